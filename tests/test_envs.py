@@ -1,0 +1,112 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs
+
+
+def run(env, actions, seed):
+    obs = [env.reset(seed=seed)[0]]
+    for a in actions:
+        obs.append(env.step(a)[0])
+    return np.array(obs)
+
+
+def test_regime_zero_is_the_plain_env():
+    actions = np.random.default_rng(0).uniform(-1, 1, (200, 3))
+    ours = run(envs.make_env("hopper", "det"), actions, seed=3)
+    plain = run(gym.make("Hopper-v5"), actions, seed=3)
+    np.testing.assert_array_equal(ours, plain)
+
+
+def test_force_random_walk_bounded_hidden_and_effective():
+    env = envs.make_env("hopper", "high")
+    actions = np.random.default_rng(1).uniform(-1, 1, (300, 3))
+    env.reset(seed=5)
+    assert env.force == 0.0
+    forces, obs = [], []
+    for a in actions:
+        o, *_ = env.step(a)
+        forces.append(env.force)
+        obs.append(o)
+        assert np.all(env.unwrapped.data.xfrc_applied[:, 0] == env.force)
+        assert np.all(env.unwrapped.data.xfrc_applied[:, 1:] == 0)
+    forces = np.array(forces)
+    assert np.abs(forces).max() <= 5.0
+    assert np.abs(np.diff(forces)).max() <= 0.5 + 1e-9  # steps of at most 0.1 fmax
+    assert np.abs(forces).max() > 0.5  # it does wander
+    plain = run(envs.make_env("hopper", 0.0), actions, seed=5)[1:]
+    assert np.abs(np.array(obs) - plain).max() > 1e-3  # the force changes the trajectory
+    assert np.array(obs).shape[1] == 11  # hidden: the observation is the plain one
+    env.reset(seed=5)
+    assert env.force == 0.0 and np.all(env.unwrapped.data.xfrc_applied == 0)
+
+
+def test_force_is_seeded():
+    actions = np.zeros((100, 3))
+    a = run(envs.make_env("hopper", 2.5), actions, seed=11)
+    b = run(envs.make_env("hopper", 2.5), actions, seed=11)
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", envs.ADROIT)
+def test_pomdp_masks_exactly_the_listed_indices(name):
+    spec = envs.get_spec(name)
+    full = envs.make_env(name, seed=0).reset(seed=0)[0]
+    masked = envs.make_env(name, pomdp=True, seed=0).reset(seed=0)[0]
+    idx = np.array(spec.pomdp_mask)
+    assert full.shape == masked.shape == (spec.obs_dim,)
+    assert np.all(masked[idx] == 0)
+    keep = np.setdiff1d(np.arange(spec.obs_dim), idx)
+    np.testing.assert_array_equal(masked[keep], full[keep])
+    np.testing.assert_array_equal(envs.mask_observations(name, full[None])[0], masked)
+
+
+def test_paper_masks():
+    assert envs.ENVS["pen"].pomdp_mask == (36, 37, 39, 40, 42, 43)
+    assert envs.ENVS["relocate"].pomdp_mask == tuple(range(30, 39))
+    assert envs.ENVS["door"].pomdp_mask == (27, 28, 32, 33, 34, 35, 36, 37, 38)
+    assert envs.ENVS["hammer"].pomdp_mask == (43, 44, 45)
+
+
+def test_horizons():
+    env = envs.make_env("pen", seed=0)
+    steps, done = 0, False
+    while not done:
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        steps += 1
+        done = term or trunc
+    assert steps == 100
+    assert envs.make_env("door").spec.max_episode_steps == 200
+    assert envs.make_env("hopper").spec.max_episode_steps == 1000
+
+
+def test_normalized_score_references():
+    for name, spec in envs.ENVS.items():
+        s = envs.normalized_score(name, [spec.ref_random, spec.ref_expert])
+        np.testing.assert_allclose(s, [0.0, 100.0], atol=1e-9)
+
+
+def test_clear_errors():
+    with pytest.raises(ValueError, match="unknown env 'cheetah'.*hopper"):
+        envs.make_env("cheetah")
+    with pytest.raises(ValueError, match="unknown regime 'wild'.*det"):
+        envs.make_env("hopper", "wild")
+    with pytest.raises(ValueError, match="no force regimes"):
+        envs.make_env("pen", 2.5)
+    with pytest.raises(ValueError, match="size 12.*11"):
+        envs.check_obs_dim("hopper", 12)
+    assert envs.parse_regime("walker2d", "high") == 12.0
+    assert envs.parse_regime("hopper", "3.75") == 3.75
+
+
+def test_env_batch_stops_finished_slots():
+    batch = envs.EnvBatch("hopper", [0.0, 5.0])
+    obs = batch.reset([1, 2])
+    assert obs.shape == (2, 11)
+    total = 0
+    while not batch.done.all():
+        o, r, term, trunc = batch.step(np.ones((2, 3)))  # falls over quickly
+        total += 1
+        assert o is not batch.obs  # a fresh array every step
+    assert total < 1000
