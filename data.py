@@ -401,12 +401,14 @@ class Normalizer:
         return cls(state["mean"].numpy(), state["std"].numpy())
 
 
-def mask_returns(tokens: torch.Tensor) -> torch.Tensor:
-    """Sec. 3.1 masking of encoder inputs ``(B, T, F)``: G zeroed at every position, G^(L)
-    zeroed on the last two tokens (current, next). Applied to normalized tokens."""
+def mask_returns(tokens: torch.Tensor, context_len: int) -> torch.Tensor:
+    """Sec. 3.1 masking of encoder inputs ``(B, T', F)``: G zeroed at every position, G^(L)
+    zeroed from position ``context_len`` on (the current and next tokens of a full chunk).
+    Indexing by position, not "the last two", keeps a causal prefix (the context alone, at
+    test time) masked exactly as inside a full chunk. Applied to normalized tokens."""
     x = tokens.clone()
     x[..., G_IDX] = 0.0
-    x[..., -2:, GL_IDX] = 0.0
+    x[..., context_len:, GL_IDX] = 0.0
     return x
 
 

@@ -172,11 +172,13 @@ def test_chunks_shapes_masks_and_normalizer_round_trip():
     one = sampler.chunk_at(np.array([2]), np.array([0]))
     assert one.pad[0, :c].all() and one.valid[0, c]
 
-    masked = data.mask_returns(chunk.tokens)
+    masked = data.mask_returns(chunk.tokens, c)
     assert (masked[..., 0] == 0).all()
     assert (masked[:, -2:, 1] == 0).all()
     torch.testing.assert_close(masked[:, :-2, 1], chunk.tokens[:, :-2, 1])
     torch.testing.assert_close(masked[..., 2:], chunk.tokens[..., 2:])
+    prefix = data.mask_returns(chunk.tokens[:, :c], c)  # the context alone: G^(L) kept
+    torch.testing.assert_close(prefix[..., 1], chunk.tokens[:, :c, 1])
 
     norm = data.Normalizer.from_state_dict(sampler.normalizer.state_dict())
     x = np.random.default_rng(1).normal(size=(5, F)).astype(np.float32)

@@ -1,0 +1,353 @@
+"""Observation-conditioned residual-quantized VAE over macro-step tokens.
+
+Paper: Sec. 2 "Residual-Quantized Variational Autoencoder", Sec. 3.1 "Tokens and masking",
+"Discretization with RQ-VAE" (the loss, the unnumbered equation of Sec. 3.1).
+
+* A causal Transformer encoder maps a masked chunk (G zeroed everywhere, G^(L) zeroed on the
+  last two tokens) to per-token features ``z``.
+* ``residual_quantize``: ``k_l = argmin_k ||r^(l-1) - e_k||``, ``r^(l) = r^(l-1) - e_{k_l}``,
+  one codebook shared across depths, straight-through gradient; the codebook is learned by
+  EMA with Laplace smoothing, dead codes restart from current residuals.
+* A causal Transformer decoder reads ``z_hat^(D)`` of every token plus the current observation
+  ``o_{t_b}`` (a linear adapter) and reconstructs every field of every token.
+* ``rqvae_loss`` = sum_tau alpha_tau ||x_hat_tau - x_tau||^2
+  + beta_ps / D sum_l ||Z - sg[Z^(l)]||^2.
+
+Shapes: ``B`` batch (any leading size for the planner API), ``T = c + 2`` tokens,
+``F = 2 + obs_dim + L * act_dim`` token features, ``D`` depth, ``K`` codebook size,
+``d`` = ``code_dim`` latent size, ``w`` = ``width`` Transformer width.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from data import GL_IDX, OBS_START, mask_returns
+
+# NOTE: the token layout (and its return masking) has one home, data.py; that module
+# imports only numpy/torch at the top, so this model stage stays free of env libraries.
+
+
+@dataclass
+class RQVAEConfig:
+    obs_dim: int = 11
+    """Observation size (set from the dataset)."""
+    act_dim: int = 3
+    """Action size (set from the dataset)."""
+    macro_len: int = 3
+    """L: primitive actions per macro-action (paper: 3)."""
+    context_len: int = 6
+    """c: context tokens before (current, next) (paper: 6)."""
+    width: int = 128
+    """Transformer feature size (paper: 512 MuJoCo, 256 Adroit)."""
+    code_dim: int = 128
+    """Latent code / codebook vector size (paper: 512)."""
+    n_layer: int = 2
+    """Transformer layers in the encoder and in the decoder (paper: 4)."""
+    n_head: int = 4
+    dropout: float = 0.1
+    codebook_size: int = 512
+    """K."""
+    depth: int = 1
+    """D: residual depth (paper: 1 MuJoCo, 2-3 Adroit)."""
+    ema_decay: float = 0.99
+    laplace_eps: float = 1e-5
+    dead_threshold: float = 0.03
+    """A code whose EMA assignment count falls below this is restarted."""
+    beta_ps: float = 1.0
+    alpha_tail: float = 1.0
+    alpha_ctx: float = 0.1
+
+    @property
+    def feat_dim(self) -> int:
+        return 2 + self.obs_dim + self.macro_len * self.act_dim
+
+    @property
+    def seq_len(self) -> int:
+        return self.context_len + 2
+
+
+RQVAE_PRESETS = {
+    "paper": dict(width=512, code_dim=512, n_layer=4, n_head=4, dropout=0.1, codebook_size=512),
+    "paper-adroit": dict(
+        width=256, code_dim=512, n_layer=4, n_head=4, dropout=0.1, codebook_size=512, depth=3
+    ),  # fmt: skip
+    "cpu": dict(width=128, code_dim=128, n_layer=2, n_head=4, dropout=0.1, codebook_size=512),
+    "tiny": dict(width=32, code_dim=16, n_layer=1, n_head=2, dropout=0.0, codebook_size=32),
+}
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def residual_quantize(z: torch.Tensor, codebook: torch.Tensor, depth: int):
+    """Residual quantization with one shared codebook (Sec. 2).
+
+    z ``(..., d)``, codebook ``(K, d)`` -> codes ``(..., D)`` long, partial sums
+    ``(D, ..., d)`` (``z_hat^(1..D)``), residuals ``(D, ..., d)`` (``r^(0..D-1)``, the inputs
+    each depth quantized). Gradients are not passed here; see ``straight_through``.
+    """
+    residual = z.detach()
+    codes, partial, residuals = [], [], []
+    total = torch.zeros_like(residual)
+    for _ in range(depth):
+        d2 = (
+            residual.pow(2).sum(-1, keepdim=True)
+            - 2 * residual @ codebook.t()
+            + codebook.pow(2).sum(-1)
+        )  # (..., K)
+        k = d2.argmin(-1)
+        e = codebook[k]
+        residuals.append(residual)
+        total = total + e
+        residual = residual - e
+        codes.append(k)
+        partial.append(total)
+    return torch.stack(codes, -1), torch.stack(partial), torch.stack(residuals)
+
+
+def straight_through(z: torch.Tensor, z_hat: torch.Tensor) -> torch.Tensor:
+    """Forward value ``z_hat``, gradient of the identity into ``z``."""
+    return z + (z_hat - z).detach()
+
+
+def token_weights(valid: torch.Tensor, alpha_tail: float, alpha_ctx: float) -> torch.Tensor:
+    """alpha_tau per token ``(B, T)``: alpha_tail on the last two, alpha_ctx before, 0 on pads."""
+    w = torch.full(valid.shape, alpha_ctx, device=valid.device)
+    w[..., -2:] = alpha_tail
+    return w * valid
+
+
+def rqvae_loss(x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_ps=1.0):
+    """The Sec. 3.1 loss. x_hat, x ``(B, T, F)``; valid ``(B, T)``; z ``(B, T, d)``;
+    partial ``(D, B, T, d)``. Squared errors are averaged over features and over the real
+    tokens of the batch, so the numbers do not depend on the batch size.
+
+    -> (total, dict of parts): ``recon`` (weighted), ``commit``, and per-field MSE.
+    """
+    n = valid.sum().clamp(min=1)
+    err = (x_hat - x).pow(2)  # (B, T, F)
+    w = token_weights(valid, alpha_tail, alpha_ctx)
+    recon = (w * err.mean(-1)).sum() / n
+    commit = ((z.unsqueeze(0) - partial.detach()).pow(2).mean(-1) * valid).sum(-1).sum(-1)
+    commit = commit.sum() / (n * partial.shape[0])
+    total = recon + beta_ps * commit
+    return total, {"recon": recon.detach(), "commit": commit.detach()}
+
+
+def field_errors(x_hat, x, valid, obs_dim: int) -> dict:
+    """Per-field MSE over real tokens (normalized units), for logging."""
+    m = valid.unsqueeze(-1).float()
+    n = valid.sum().clamp(min=1)
+    err = (x_hat - x).pow(2) * m
+    o = slice(OBS_START, OBS_START + obs_dim)
+    return {
+        "G": (err[..., 0].sum() / n).item(),
+        "GL": (err[..., GL_IDX].sum() / n).item(),
+        "obs": (err[..., o].mean(-1).sum() / n).item(),
+        "act": (err[..., OBS_START + obs_dim :].mean(-1).sum() / n).item(),
+    }
+
+
+def ema_update(codebook, cluster_size, embed_sum, residuals, codes, valid, decay, eps):
+    """EMA codebook step with Laplace smoothing (van den Oord et al. 2017), in place.
+
+    residuals ``(D, N, d)`` and codes ``(D, N)`` of the N real tokens at every depth; all
+    depths update the one shared codebook ``(K, d)``.
+    """
+    K = codebook.shape[0]
+    flat_r = residuals[:, valid].reshape(-1, codebook.shape[1])
+    flat_k = codes[:, valid].reshape(-1)
+    onehot = F.one_hot(flat_k, K).type(flat_r.dtype)  # (N*D, K)
+    cluster_size.mul_(decay).add_(onehot.sum(0), alpha=1 - decay)
+    embed_sum.mul_(decay).add_(onehot.t() @ flat_r, alpha=1 - decay)
+    n = cluster_size.sum()
+    smoothed = (cluster_size + eps) / (n + K * eps) * n
+    codebook.copy_(embed_sum / smoothed.unsqueeze(1))
+
+
+def restart_dead_codes(codebook, cluster_size, embed_sum, residuals, threshold, generator=None):
+    """Codes used less than ``threshold`` (EMA count) jump to random current residuals
+    ``(N, d)``. Returns how many were restarted."""
+    dead = torch.nonzero(cluster_size < threshold).squeeze(-1)
+    if len(dead) == 0 or len(residuals) == 0:
+        return 0
+    pick = torch.randint(len(residuals), (len(dead),), generator=generator, device="cpu")
+    new = residuals[pick.to(residuals.device)]
+    codebook[dead] = new
+    cluster_size[dead] = 1.0
+    embed_sum[dead] = new
+    return len(dead)
+
+
+def code_usage(codes: torch.Tensor, valid: torch.Tensor, K: int) -> dict:
+    """Per-depth fraction of codes used and perplexity; codes ``(B, T, D)``."""
+    out = {}
+    for l in range(codes.shape[-1]):
+        counts = torch.bincount(codes[..., l][valid], minlength=K).float()
+        p = counts / counts.sum().clamp(min=1)
+        out[f"usage_d{l + 1}"] = (counts > 0).float().mean().item()
+        out[f"perplexity_d{l + 1}"] = math.exp(-(p * (p + 1e-12).log()).sum().item())
+    return out
+
+
+# --------------------------------------------------------------------------- model
+
+
+def causal_transformer(width: int, n_layer: int, n_head: int, dropout: float) -> nn.Module:
+    """Pre-LayerNorm causal Transformer (used with ``is_causal=True`` masks)."""
+    layer = nn.TransformerEncoderLayer(
+        width, n_head, 4 * width, dropout, activation="gelu", batch_first=True, norm_first=True
+    )
+    return nn.TransformerEncoder(layer, n_layer, enable_nested_tensor=False)
+
+
+def run_causal(net: nn.Module, h: torch.Tensor) -> torch.Tensor:
+    """Causal self-attention over the token axis of ``h`` ``(B, T, w)``."""
+    mask = nn.Transformer.generate_square_subsequent_mask(h.shape[1], device=h.device)
+    return net(h, mask=mask, is_causal=True)
+
+
+class RQVAE(nn.Module):
+    """Encoder, shared EMA codebook and observation-conditioned decoder (Sec. 3.1)."""
+
+    def __init__(self, cfg: RQVAEConfig, norm_mean=None, norm_std=None):
+        super().__init__()
+        self.cfg = cfg
+        w, Fd = cfg.width, cfg.feat_dim
+        self.enc_in = nn.Linear(Fd, w)
+        self.enc_pos = nn.Parameter(torch.zeros(cfg.seq_len, w))
+        self.encoder = causal_transformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.enc_out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, cfg.code_dim))
+        self.pad = nn.Parameter(torch.zeros(w))  # left pads (before the episode start)
+        self.dec_in = nn.Linear(cfg.code_dim, w)
+        self.obs_adapter = nn.Linear(cfg.obs_dim, w)
+        self.dec_pos = nn.Parameter(torch.zeros(cfg.seq_len, w))
+        self.decoder = causal_transformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.dec_out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, Fd))
+        nn.init.normal_(self.enc_pos, std=0.02)
+        nn.init.normal_(self.dec_pos, std=0.02)
+        nn.init.normal_(self.pad, std=0.02)
+        K = cfg.codebook_size
+        self.register_buffer("codebook", torch.randn(K, cfg.code_dim) * 0.1)
+        self.register_buffer("cluster_size", torch.ones(K))
+        self.register_buffer("embed_sum", self.codebook.clone())
+        self.register_buffer("initialized", torch.tensor(False))
+        mean = torch.zeros(Fd) if norm_mean is None else torch.as_tensor(norm_mean).float()
+        std = torch.ones(Fd) if norm_std is None else torch.as_tensor(norm_std).float()
+        self.register_buffer("norm_mean", mean)
+        self.register_buffer("norm_std", std)
+
+    # -- stage 1 ---------------------------------------------------------------------------
+
+    def encode_z(self, tokens: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+        """Normalized tokens ``(B, T, F)`` (unmasked), pad ``(B, T)`` -> z ``(B, T, d)``."""
+        h = self.enc_in(mask_returns(tokens, self.cfg.context_len))
+        h = torch.where(pad.unsqueeze(-1), self.pad, h) + self.enc_pos[: h.shape[1]]
+        return self.enc_out(run_causal(self.encoder, h))
+
+    def decode_z(self, z_hat: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Quantized ``(B, T', d)`` (T' <= T: a causal prefix), pad ``(B, T')``, normalized
+        current observation ``(B, obs_dim)`` -> reconstructed normalized tokens ``(B, T', F)``."""
+        h = self.dec_in(z_hat)
+        h = torch.where(pad.unsqueeze(-1), self.pad, h)
+        h = h + self.dec_pos[: h.shape[1]] + self.obs_adapter(obs).unsqueeze(1)
+        return self.dec_out(run_causal(self.decoder, h))
+
+    def current_obs(self, tokens: torch.Tensor) -> torch.Tensor:
+        """o_{t_b}: the current token's (position c) observation, normalized ``(B, obs_dim)``."""
+        c, o = self.cfg.context_len, self.cfg.obs_dim
+        return tokens[:, c, OBS_START : OBS_START + o]
+
+    def forward(self, tokens, pad, valid, update_codebook: bool = False, generator=None):
+        """A training step's forward: -> (loss, logs, codes ``(B, T, D)``, x_hat)."""
+        cfg = self.cfg
+        z = self.encode_z(tokens, pad)
+        real = valid & ~pad
+        if update_codebook and not bool(self.initialized):
+            self._init_codebook(z.detach()[real], generator)
+        codes, partial, residuals = residual_quantize(z, self.codebook, cfg.depth)
+        if update_codebook:
+            with torch.no_grad():
+                ema_update(self.codebook, self.cluster_size, self.embed_sum, residuals,
+                           codes.movedim(-1, 0), real, cfg.ema_decay, cfg.laplace_eps)  # fmt: skip
+                restarted = restart_dead_codes(
+                    self.codebook, self.cluster_size, self.embed_sum,
+                    residuals[:, real].reshape(-1, cfg.code_dim), cfg.dead_threshold, generator,
+                )  # fmt: skip
+        z_q = straight_through(z, partial[-1])
+        x_hat = self.decode_z(z_q, pad, self.current_obs(tokens))
+        loss, logs = rqvae_loss(x_hat, tokens, valid, z, partial,
+                                cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps)  # fmt: skip
+        logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.obs_dim))
+        logs.update(code_usage(codes, real, cfg.codebook_size))
+        if update_codebook:
+            logs["restarted"] = restarted
+        return loss, logs, codes, x_hat
+
+    def _init_codebook(self, z: torch.Tensor, generator=None) -> None:
+        """Start the codebook on random encoder outputs (k-means++ style seeding is overkill)."""
+        pick = torch.randint(len(z), (self.cfg.codebook_size,), generator=generator)
+        self.codebook.copy_(z[pick.to(z.device)] + 0.01 * torch.randn_like(self.codebook))
+        self.embed_sum.copy_(self.codebook)
+        self.cluster_size.fill_(1.0)
+        self.initialized.fill_(True)
+
+    # -- the planner's API (normalized inputs in, env units out where stated) ---------------
+
+    @torch.no_grad()
+    def encode(self, tokens: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+        """Normalized tokens ``(..., T', F)`` -> codes ``(..., T', D)``. Causal, so a context
+        of c tokens can be encoded on its own."""
+        lead = tokens.shape[:-2]
+        z = self.encode_z(tokens.flatten(0, -3), pad.flatten(0, -2))
+        codes, _, _ = residual_quantize(z, self.codebook, self.cfg.depth)
+        return codes.reshape(*lead, *codes.shape[1:])
+
+    def embed(self, codes: torch.Tensor) -> torch.Tensor:
+        """Codes ``(..., D)`` -> z_hat^(D) ``(..., d)``: the sum of the stack's code vectors."""
+        return self.codebook[codes].sum(-2)
+
+    @torch.no_grad()
+    def decode(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Code stacks ``(N, T', D)``, pad ``(N, T')``, current observation in env units
+        ``(N, obs_dim)`` -> tokens in env units ``(N, T', F)``."""
+        o = slice(OBS_START, OBS_START + self.cfg.obs_dim)
+        obs_n = (obs - self.norm_mean[o]) / self.norm_std[o]
+        x = self.decode_z(self.embed(codes), pad, obs_n)
+        return x * self.norm_std + self.norm_mean
+
+    def fields(self, x: torch.Tensor) -> dict:
+        """Split decoded tokens ``(..., F)`` (env units) into G, GL, obs, macro-action."""
+        o, L, a = self.cfg.obs_dim, self.cfg.macro_len, self.cfg.act_dim
+        return {
+            "G": x[..., 0],
+            "GL": x[..., GL_IDX],
+            "obs": x[..., OBS_START : OBS_START + o],
+            "actions": x[..., OBS_START + o :].reshape(*x.shape[:-1], L, a),
+        }
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def checkpoint(self) -> dict:
+        return {"config": asdict(self.cfg), "model": self.state_dict()}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, expect: RQVAEConfig | None = None) -> RQVAE:
+        """Rebuild from ``checkpoint()``; with ``expect``, a config mismatch is a clear error."""
+        cfg = RQVAEConfig(**ckpt["config"])
+        if expect is not None and asdict(expect) != asdict(cfg):
+            diff = {k: (v, getattr(expect, k)) for k, v in asdict(cfg).items()
+                    if getattr(expect, k) != v}  # fmt: skip
+            raise ValueError(
+                f"RQ-VAE checkpoint was made with another config (checkpoint vs asked: {diff}); "
+                "pass the same settings or train a new model"
+            )
+        model = cls(cfg)
+        model.load_state_dict(ckpt["model"])
+        return model
