@@ -340,14 +340,20 @@ class RQVAE(nn.Module):
     @classmethod
     def from_checkpoint(cls, ckpt: dict, expect: RQVAEConfig | None = None) -> RQVAE:
         """Rebuild from ``checkpoint()``; with ``expect``, a config mismatch is a clear error."""
-        cfg = RQVAEConfig(**ckpt["config"])
-        if expect is not None and asdict(expect) != asdict(cfg):
-            diff = {k: (v, getattr(expect, k)) for k, v in asdict(cfg).items()
-                    if getattr(expect, k) != v}  # fmt: skip
-            raise ValueError(
-                f"RQ-VAE checkpoint was made with another config (checkpoint vs asked: {diff}); "
-                "pass the same settings or train a new model"
-            )
-        model = cls(cfg)
+        model = cls(load_config(RQVAEConfig, ckpt["config"], expect, "RQ-VAE"))
         model.load_state_dict(ckpt["model"])
         return model
+
+
+def load_config(cfg_cls, saved: dict, expect, what: str):
+    """A stage's config from a checkpoint; differing from ``expect`` is one clear error."""
+    cfg = cfg_cls(**saved)
+    if expect is not None and asdict(expect) != asdict(cfg):
+        diff = {
+            k: (v, getattr(expect, k)) for k, v in asdict(cfg).items() if getattr(expect, k) != v
+        }
+        raise ValueError(
+            f"{what} checkpoint was made with another config (checkpoint vs asked: {diff}); "
+            "pass the same settings or train a new model"
+        )
+    return cfg

@@ -1,0 +1,237 @@
+"""In-context temporal prior over residual code stacks with a shared depth head.
+
+Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
+``p(k_{t,1:D} | k_<t, o_t) = prod_l p(k_{t,l} | k_<t, k_{t,<l}, o_t)`` and L_prior), App. A
+(Alg. ``SampleStack``, ``TopKTempCat``).
+
+* Temporal trunk, causal over macro positions: position t reads the stack of t-1 embedded as
+  the sum of its code embeddings ``sum_j e(k_{t-1,j})`` (a start vector at t = 0, a pad vector
+  for left pads), plus positional and observation embeddings, and yields ``h_t``.
+* Depth head, one MLP shared over depths: logits of ``k_{t,l}`` from
+  ``[h_t, depth embedding l, sum_{j<l} e(k_{t,j})]``. A stack is never expanded into D tokens.
+* ``prior_nll``, ``top_k_temp_cat``, batched sampling / log-probabilities for the planner.
+
+Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
+``w`` width, ``n`` samples per row.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rqvae import causal_transformer, load_config, run_causal
+
+
+@dataclass
+class PriorConfig:
+    obs_dim: int = 11
+    """Observation size (must match the RQ-VAE)."""
+    codebook_size: int = 512
+    """K (must match the RQ-VAE)."""
+    depth: int = 1
+    """D (must match the RQ-VAE)."""
+    context_len: int = 6
+    """c (must match the RQ-VAE)."""
+    width: int = 128
+    n_layer: int = 2
+    n_head: int = 4
+    dropout: float = 0.1
+
+    @property
+    def seq_len(self) -> int:
+        return self.context_len + 2
+
+
+PRIOR_PRESETS = {
+    "paper": dict(width=512, n_layer=4, n_head=4, dropout=0.1),
+    "paper-adroit": dict(width=256, n_layer=4, n_head=4, dropout=0.1),
+    "cpu": dict(width=128, n_layer=2, n_head=4, dropout=0.1),
+    "tiny": dict(width=32, n_layer=1, n_head=2, dropout=0.0),
+}
+
+
+def check_compatible(prior_cfg: PriorConfig, rqvae_cfg) -> None:
+    """The prior models the RQ-VAE's codes: K, D, c and the observation size must agree."""
+    for field in ("codebook_size", "depth", "context_len", "obs_dim"):
+        a, b = getattr(prior_cfg, field), getattr(rqvae_cfg, field)
+        if a != b:
+            raise ValueError(
+                f"prior {field}={a} does not match the RQ-VAE's {field}={b}; train the prior "
+                "on codes of this RQ-VAE (same --rqvae settings)"
+            )
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def top_k_temp_cat(
+    logits: torch.Tensor, temperature: float, top: float, generator=None, num_samples: int = 1
+) -> torch.Tensor:
+    """App. A ``TopKTempCat``: keep the ``top`` best codes (a count >= 1, or a fraction of K
+    in (0, 1)), divide by ``temperature``, sample. logits ``(..., K)`` -> ``(..., n)``.
+    ``temperature == 0`` is the argmax."""
+    K = logits.shape[-1]
+    k = int(top) if top >= 1 else max(1, math.ceil(top * K))
+    k = min(k, K)
+    if temperature <= 0:
+        return logits.argmax(-1, keepdim=True).expand(*logits.shape[:-1], num_samples)
+    vals, idx = logits.topk(k, dim=-1)
+    probs = F.softmax(vals / temperature, dim=-1).reshape(-1, k)
+    pick = torch.multinomial(probs, num_samples, replacement=True, generator=generator)
+    return idx.reshape(-1, k).gather(-1, pick).reshape(*logits.shape[:-1], num_samples)
+
+
+def prior_nll(logits: torch.Tensor, codes: torch.Tensor, mask: torch.Tensor) -> dict:
+    """Teacher-forced ``-sum_l log p(k_{t,l} | ...)`` averaged over the real positions.
+
+    logits ``(B, T, D, K)``, codes ``(B, T, D)``, mask ``(B, T)`` -> ``nll`` (nats per
+    position, summed over depths; the loss), ``nll_d{l}`` per depth, ``bits_per_code``,
+    and ``per_position`` ``(T,)`` (mean NLL at each chunk position, for analysis).
+    """
+    nll = F.cross_entropy(logits.flatten(0, -2), codes.flatten(), reduction="none")
+    nll = nll.view(codes.shape) * mask.unsqueeze(-1)  # (B, T, D)
+    n = mask.sum().clamp(min=1)
+    out = {"nll": nll.sum() / n}
+    for l in range(codes.shape[-1]):
+        out[f"nll_d{l + 1}"] = nll[..., l].sum().detach() / n
+    out["bits_per_code"] = out["nll"].detach() / (codes.shape[-1] * math.log(2))
+    out["per_position"] = nll.sum(-1).sum(0).detach() / mask.sum(0).clamp(min=1)
+    return out
+
+
+def per_depth(values: float | Sequence[float], depth: int) -> list[float]:
+    """A per-depth setting from one number or one per depth."""
+    if isinstance(values, (int, float)):
+        return [float(values)] * depth
+    values = list(values)
+    if len(values) == 1:
+        return values * depth
+    if len(values) != depth:
+        raise ValueError(f"need 1 or {depth} per-depth values, got {len(values)}: {values}")
+    return values
+
+
+# --------------------------------------------------------------------------- model
+
+
+class Prior(nn.Module):
+    """Temporal trunk + shared MLP depth head (Sec. 3.2)."""
+
+    def __init__(self, cfg: PriorConfig, obs_mean=None, obs_std=None):
+        super().__init__()
+        self.cfg = cfg
+        w, K, D = cfg.width, cfg.codebook_size, cfg.depth
+        self.code_emb = nn.Embedding(K, w)
+        self.start = nn.Parameter(torch.randn(w) * 0.02)
+        self.pad = nn.Parameter(torch.randn(w) * 0.02)
+        self.pos = nn.Parameter(torch.randn(cfg.seq_len, w) * 0.02)
+        self.obs_emb = nn.Linear(cfg.obs_dim, w)
+        self.trunk = causal_transformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.ln = nn.LayerNorm(w)
+        self.depth_emb = nn.Parameter(torch.randn(D, w) * 0.02)
+        self.head = nn.Sequential(nn.Linear(3 * w, 2 * w), nn.GELU(), nn.Linear(2 * w, K))
+        mean = torch.zeros(cfg.obs_dim) if obs_mean is None else torch.as_tensor(obs_mean)
+        std = torch.ones(cfg.obs_dim) if obs_std is None else torch.as_tensor(obs_std)
+        self.register_buffer("obs_mean", mean.float())
+        self.register_buffer("obs_std", std.float())
+
+    def trunk_states(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor):
+        """Codes ``(B, T', D)`` of positions 0..T'-1, pad ``(B, T')``, observation in env
+        units ``(B, obs_dim)`` -> h ``(B, T'+1, w)``: ``h[:, t]`` predicts the stack at t."""
+        B, Tp, _ = codes.shape
+        e = self.code_emb(codes).sum(-2)  # (B, T', w)
+        e = torch.where(pad.unsqueeze(-1), self.pad, e)
+        x = torch.cat([self.start.expand(B, 1, -1), e], 1)  # shifted by one
+        obs_n = (obs - self.obs_mean) / self.obs_std
+        x = x + self.pos[: Tp + 1] + self.obs_emb(obs_n).unsqueeze(1)
+        return self.ln(run_causal(self.trunk, x))
+
+    def head_logits(self, h: torch.Tensor, partial: torch.Tensor, l: int) -> torch.Tensor:
+        """Depth-l logits ``(..., K)`` from h ``(..., w)`` and the partial sum ``(..., w)``."""
+        d = self.depth_emb[l].expand_as(h)
+        return self.head(torch.cat([h, d, partial], -1))
+
+    def forward(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks."""
+        h = self.trunk_states(codes[:, :-1], pad[:, :-1], obs)  # (B, T, w)
+        e = self.code_emb(codes)  # (B, T, D, w)
+        partial = torch.cat([torch.zeros_like(e[:, :, :1]), e[:, :, :-1].cumsum(2)], 2)
+        D = self.cfg.depth
+        hd = h.unsqueeze(2).expand(-1, -1, D, -1)
+        d = self.depth_emb.expand_as(hd)
+        return self.head(torch.cat([hd, d, partial], -1))
+
+    # -- the planner's queries: one trunk call for all rows ---------------------------------
+
+    def _state(self, obs, ctx, pad, cur):
+        """h at the position to sample: the current one (``cur`` None) or the next one."""
+        if cur is not None:
+            ctx = torch.cat([ctx, cur.unsqueeze(1)], 1)
+            pad = torch.cat([pad, torch.zeros_like(pad[:, :1])], 1)
+        return self.trunk_states(ctx, pad, obs)[:, -1]  # (N, w)
+
+    @torch.no_grad()
+    def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int = 1, temperature=1.0,
+               top=0.25, generator=None, cur=None):  # fmt: skip
+        """Alg. ``SampleStack`` for many rows at once.
+
+        obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad ``(N, c)``; ``cur`` ``(N, D)``
+        samples the *next* stack given the current one (the outcome). ``n_coarse`` depth-1
+        draws per row, each completed ``n_complete`` times to depth D. ``temperature`` and
+        ``top`` are one value or one per depth.
+        -> stacks ``(N, n, D)``, log-probabilities ``(N, n)`` (untempered, all K codes),
+        with ``n = n_coarse * n_complete``.
+        """
+        D = self.cfg.depth
+        temps, tops = per_depth(temperature, D), per_depth(top, D)
+        h = self._state(obs, ctx, pad, cur)
+        N, n = h.shape[0], n_coarse * n_complete
+        logits = self.head_logits(h, torch.zeros_like(h), 0)
+        k1 = top_k_temp_cat(logits, temps[0], tops[0], generator, n_coarse)  # (N, n_coarse)
+        k1 = k1.repeat_interleave(n_complete, 1)  # (N, n)
+        logp = F.log_softmax(logits, -1).gather(-1, k1)
+        h = h.unsqueeze(1).expand(N, n, -1)
+        codes, partial = [k1], self.code_emb(k1)
+        for l in range(1, D):
+            logits = self.head_logits(h, partial, l)
+            k = top_k_temp_cat(logits, temps[l], tops[l], generator).squeeze(-1)
+            logp = logp + F.log_softmax(logits, -1).gather(-1, k.unsqueeze(-1)).squeeze(-1)
+            codes.append(k)
+            partial = partial + self.code_emb(k)
+        return torch.stack(codes, -1), logp
+
+    @torch.no_grad()
+    def log_prob(self, obs, ctx, pad, stacks, cur=None) -> torch.Tensor:
+        """Untempered ``log p(stack)`` summed over depths: stacks ``(N, m, D)`` -> ``(N, m)``."""
+        h = self._state(obs, ctx, pad, cur).unsqueeze(1).expand(-1, stacks.shape[1], -1)
+        e = self.code_emb(stacks)
+        partial = torch.cat([torch.zeros_like(e[:, :, :1]), e[:, :, :-1].cumsum(2)], 2)
+        logp = 0
+        for l in range(self.cfg.depth):
+            lp = F.log_softmax(self.head_logits(h, partial[:, :, l], l), -1)
+            logp = logp + lp.gather(-1, stacks[..., l : l + 1]).squeeze(-1)
+        return logp
+
+    @torch.no_grad()
+    def greedy(self, obs, ctx, pad, cur=None) -> torch.Tensor:
+        """The argmax code at each depth (the H = 0 ablation): -> ``(N, D)``."""
+        stacks, _ = self.sample(obs, ctx, pad, 1, 1, temperature=0.0, top=1, cur=cur)
+        return stacks[:, 0]
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def checkpoint(self) -> dict:
+        return {"config": asdict(self.cfg), "model": self.state_dict()}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, expect: PriorConfig | None = None) -> Prior:
+        """Rebuild from ``checkpoint()``; with ``expect``, a config mismatch is a clear error."""
+        model = cls(load_config(PriorConfig, ckpt["config"], expect, "prior"))
+        model.load_state_dict(ckpt["model"])
+        return model

@@ -1,0 +1,199 @@
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import prior
+import rqvae
+
+
+def tiny(**kw):
+    base = dict(obs_dim=2, codebook_size=8, depth=2, context_len=3, **prior.PRIOR_PRESETS["tiny"])
+    return prior.PriorConfig(**{**base, **kw})
+
+
+def markov_codes(n, T, K, seed):
+    """Stacks from a known chain: k1 ~ P1[k1_prev], k2 ~ P2[k1]. -> codes, entropy rate."""
+    rng = np.random.default_rng(seed)
+    P1 = rng.dirichlet(np.full(K, 0.3), K)
+    P2 = rng.dirichlet(np.full(K, 0.3), K)
+    draw = lambda P, rows: (rng.random((len(rows), 1)) > P[rows].cumsum(-1)).sum(-1).clip(0, K - 1)
+    w, v = np.linalg.eig(P1.T)
+    pi = np.real(v[:, np.argmax(np.real(w))])
+    pi /= pi.sum()
+    codes = np.zeros((n, T, 2), dtype=np.int64)
+    k = rng.choice(K, size=n, p=pi)
+    for t in range(T):
+        k = draw(P1, k)
+        codes[:, t] = np.stack([k, draw(P2, k)], -1)
+    H = lambda P: -(P * np.log(P + 1e-30)).sum(-1)
+    return torch.from_numpy(codes), float(pi @ H(P1) + pi @ H(P2))
+
+
+def fit(cfg, codes, steps, obs=None, seed=0, lr=3e-3):
+    torch.manual_seed(seed)
+    model = prior.Prior(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr)
+    n, T, _ = codes.shape
+    g = torch.Generator().manual_seed(seed)
+    pad = torch.zeros(n, T, dtype=torch.bool)
+    obs = torch.zeros(n, cfg.obs_dim) if obs is None else obs
+    for _ in range(steps):
+        i = torch.randint(n, (128,), generator=g)
+        out = prior.prior_nll(model(codes[i], pad[i], obs[i]), codes[i], ~pad[i])
+        opt.zero_grad()
+        out["nll"].backward()
+        opt.step()
+    return model.eval()
+
+
+def test_learns_a_markov_chain_well_below_uniform():
+    K = 8
+    codes, entropy = markov_codes(6000, 5, K, seed=0)
+    cfg = tiny(codebook_size=K, context_len=3)
+    model = fit(cfg, codes[:5000], 300)
+    test = codes[5000:]
+    pad = torch.zeros(test.shape[:2], dtype=torch.bool)
+    with torch.no_grad():
+        out = prior.prior_nll(model(test, pad, torch.zeros(len(test), 2)), test, ~pad)
+    nll_later = out["per_position"][1:].mean().item()  # position 0 has no history
+    assert entropy < 0.7 * 2 * math.log(K)  # the chain is far from uniform
+    assert nll_later < 0.8 * 2 * math.log(K)
+    assert nll_later < entropy + 0.25
+    assert out["bits_per_code"] > 0
+
+
+def test_stack_probabilities_sum_to_one():
+    torch.manual_seed(0)
+    cfg = tiny(codebook_size=4, depth=2)
+    model = prior.Prior(cfg).eval()
+    stacks = torch.tensor(list(itertools.product(range(4), repeat=2)))  # (16, 2)
+    N = 3
+    obs = torch.randn(N, 2)
+    ctx = torch.randint(4, (N, 3, 2))
+    pad = torch.tensor([[True, False, False], [False] * 3, [True, True, False]])
+    lp = model.log_prob(obs, ctx, pad, stacks.expand(N, -1, -1))
+    torch.testing.assert_close(lp.exp().sum(-1), torch.ones(N))
+    lp_next = model.log_prob(obs, ctx, pad, stacks.expand(N, -1, -1), cur=ctx[:, 0])
+    torch.testing.assert_close(lp_next.exp().sum(-1), torch.ones(N))
+    # teacher forcing agrees with the planner's query
+    full = torch.cat([ctx, stacks[5].expand(N, 1, 2)], 1)
+    logits = model(
+        torch.cat([full, full[:, :1]], 1), torch.cat([pad, torch.zeros(N, 2, dtype=bool)], 1), obs
+    )
+    tf = torch.log_softmax(logits[:, 3], -1)
+    expect = tf[:, 0].gather(-1, stacks[5, :1].expand(N, 1)) + tf[:, 1].gather(
+        -1, stacks[5, 1:].expand(N, 1)
+    )
+    torch.testing.assert_close(lp[:, 5], expect.squeeze(-1))
+
+
+def test_causal_over_positions():
+    torch.manual_seed(0)
+    model = prior.Prior(tiny()).eval()
+    codes = torch.randint(8, (4, 5, 2))
+    pad = torch.zeros(4, 5, dtype=torch.bool)
+    obs = torch.randn(4, 2)
+    a = model(codes, pad, obs)
+    b_codes = codes.clone()
+    b_codes[:, 3:] = torch.randint(8, (4, 2, 2))
+    b = model(b_codes, pad, obs)
+    torch.testing.assert_close(a[:, :3], b[:, :3])
+    assert not torch.allclose(a[:, 4], b[:, 4])
+    # within a position, depth 1 does not see the stack's own codes
+    c_codes = codes.clone()
+    c_codes[:, 2, 0] = (codes[:, 2, 0] + 1) % 8
+    c = model(c_codes, pad, obs)
+    torch.testing.assert_close(a[:, 2, 0], c[:, 2, 0])
+    assert not torch.allclose(a[:, 2, 1], c[:, 2, 1])
+
+
+def test_context_helps_with_hidden_regimes():
+    """Two regimes step the code by +1 or +3; one past code cannot tell them apart."""
+    K, n, T = 8, 800, 8
+    g = np.random.default_rng(0)
+    step = np.where(np.arange(n) % 2 == 0, 1, 3)
+    start = g.integers(K, size=n)
+    k = (start[:, None] + step[:, None] * np.arange(T)[None]) % K
+    noise = g.random((n, T)) < 0.1
+    k = np.where(noise, g.integers(K, size=(n, T)), k)
+    codes = torch.from_numpy(np.stack([k, np.zeros_like(k)], -1))
+
+    def current_nll(c):
+        cfg = tiny(codebook_size=K, context_len=c)
+        chunks = codes[:, T - (c + 2) :]
+        model = fit(cfg, chunks[:700], 250)
+        test = chunks[700:]
+        pad = torch.zeros(test.shape[:2], dtype=torch.bool)
+        with torch.no_grad():
+            out = prior.prior_nll(model(test, pad, torch.zeros(len(test), 2)), test, ~pad)
+        return out["per_position"][c].item()  # the current macro step, the planner's query
+
+    assert current_nll(6) < current_nll(1) - 0.3
+
+
+def test_top_k_temp_cat():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.tensor([[2.0, 1.0, 0.5, 0.0, -1.0, -3.0, 0.2, 1.5]])
+    s = prior.top_k_temp_cat(logits, 1.0, 3, g, num_samples=4000)
+    assert set(s.unique().tolist()) <= {0, 7, 1}
+    s = prior.top_k_temp_cat(logits, 1.0, 0.25, g, num_samples=10)  # fraction: top 2
+    assert set(s.unique().tolist()) <= {0, 7}
+    cold = prior.top_k_temp_cat(logits, 1e-4, 8, g, num_samples=200)
+    assert (cold == 0).all()
+    assert (prior.top_k_temp_cat(logits, 0.0, 8, g, 3) == 0).all()
+    T = 2.0
+    s = prior.top_k_temp_cat(logits, T, 3, g, num_samples=40000)
+    freq = torch.bincount(s.flatten(), minlength=8).float() / s.numel()
+    expect = torch.softmax(logits[0, [0, 1, 7]] / T, -1)
+    torch.testing.assert_close(freq[[0, 1, 7]], expect, atol=0.01, rtol=0)
+    a = prior.top_k_temp_cat(logits, 1.0, 4, torch.Generator().manual_seed(5), 20)
+    b = prior.top_k_temp_cat(logits, 1.0, 4, torch.Generator().manual_seed(5), 20)
+    assert torch.equal(a, b)
+
+
+def test_batched_sampling_shapes_greedy_and_seeding():
+    torch.manual_seed(0)
+    model = prior.Prior(tiny(depth=3)).eval()
+    N = 5
+    obs, ctx = torch.randn(N, 2), torch.randint(8, (N, 3, 3))
+    pad = torch.zeros(N, 3, dtype=torch.bool)
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    s1, lp1 = model.sample(
+        obs, ctx, pad, 4, 2, temperature=(1.0, 0.5, 0.5), top=(4, 4, 2), generator=g1
+    )
+    s2, lp2 = model.sample(
+        obs, ctx, pad, 4, 2, temperature=(1.0, 0.5, 0.5), top=(4, 4, 2), generator=g2
+    )
+    assert s1.shape == (N, 8, 3) and lp1.shape == (N, 8)
+    assert torch.equal(s1, s2) and torch.equal(lp1, lp2)
+    assert torch.equal(s1[:, 0::2, 0], s1[:, 1::2, 0])  # J completions share the coarse code
+    torch.testing.assert_close(lp1, model.log_prob(obs, ctx, pad, s1))
+    greedy = model.greedy(obs, ctx, pad)
+    lp_all = model.log_prob(obs, ctx, pad, greedy.unsqueeze(1))
+    assert greedy.shape == (N, 3) and torch.isfinite(lp_all).all()
+    with pytest.raises(ValueError, match="per-depth"):
+        model.sample(obs, ctx, pad, 2, temperature=(1.0, 1.0))
+
+
+def test_checkpoint_round_trip_and_mismatch_with_rqvae():
+    torch.manual_seed(0)
+    cfg = tiny()
+    model = prior.Prior(cfg).eval()
+    back = prior.Prior.from_checkpoint(model.checkpoint(), expect=cfg).eval()
+    codes = torch.randint(8, (2, 5, 2))
+    pad = torch.zeros(2, 5, dtype=torch.bool)
+    obs = torch.randn(2, 2)
+    torch.testing.assert_close(back(codes, pad, obs), model(codes, pad, obs))
+    rq = rqvae.RQVAEConfig(obs_dim=2, context_len=3, codebook_size=8, depth=2)
+    prior.check_compatible(cfg, rq)
+    with pytest.raises(
+        ValueError, match="codebook_size=16 does not match the RQ-VAE's codebook_size=8"
+    ):
+        prior.check_compatible(tiny(codebook_size=16), rq)
+    with pytest.raises(ValueError, match="depth"):
+        prior.check_compatible(tiny(depth=1), rq)
+    with pytest.raises(ValueError, match="another config"):
+        prior.Prior.from_checkpoint(model.checkpoint(), expect=tiny(width=64))
