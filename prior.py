@@ -71,20 +71,30 @@ def check_compatible(prior_cfg: PriorConfig, rqvae_cfg) -> None:
 
 
 def top_k_temp_cat(
-    logits: torch.Tensor, temperature: float, top: float, generator=None, num_samples: int = 1
+    logits: torch.Tensor,
+    temperature: float,
+    top: float,
+    generator=None,
+    num_samples: int = 1,
+    u: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """App. A ``TopKTempCat``: keep the ``top`` best codes (a count >= 1, or a fraction of K
     in (0, 1)), divide by ``temperature``, sample. logits ``(..., K)`` -> ``(..., n)``.
-    ``temperature == 0`` is the argmax."""
+
+    Draws by inverse CDF from uniforms ``u`` ``(..., n)`` (from ``generator`` when not given),
+    so a caller can hand every row its own random stream (the planner does: one generator
+    per root, whatever the batch). ``temperature == 0`` is the argmax.
+    """  # fmt: skip
     K = logits.shape[-1]
-    k = int(top) if top >= 1 else max(1, math.ceil(top * K))
-    k = min(k, K)
+    k = min(K, int(top) if top >= 1 else max(1, math.ceil(top * K)))
     if temperature <= 0:
         return logits.argmax(-1, keepdim=True).expand(*logits.shape[:-1], num_samples)
-    vals, idx = logits.topk(k, dim=-1)
-    probs = F.softmax(vals / temperature, dim=-1).reshape(-1, k)
-    pick = torch.multinomial(probs, num_samples, replacement=True, generator=generator)
-    return idx.reshape(-1, k).gather(-1, pick).reshape(*logits.shape[:-1], num_samples)
+    vals, idx = logits.topk(k, dim=-1)  # sorted, best first
+    cdf = F.softmax(vals / temperature, dim=-1).cumsum(-1)
+    if u is None:
+        u = torch.rand(*logits.shape[:-1], num_samples, generator=generator, device=logits.device)
+    pick = torch.searchsorted(cdf, (u * cdf[..., -1:]).contiguous()).clamp(max=k - 1)
+    return idx.gather(-1, pick)
 
 
 def prior_nll(logits: torch.Tensor, codes: torch.Tensor, mask: torch.Tensor) -> dict:
@@ -178,13 +188,14 @@ class Prior(nn.Module):
 
     @torch.no_grad()
     def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int = 1, temperature=1.0,
-               top=0.25, generator=None, cur=None):  # fmt: skip
+               top=0.25, generator=None, cur=None, u=None):  # fmt: skip
         """Alg. ``SampleStack`` for many rows at once.
 
         obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad ``(N, c)``; ``cur`` ``(N, D)``
         samples the *next* stack given the current one (the outcome). ``n_coarse`` depth-1
         draws per row, each completed ``n_complete`` times to depth D. ``temperature`` and
-        ``top`` are one value or one per depth.
+        ``top`` are one value or one per depth. ``u`` ``(N, n, D)`` are the uniforms to draw
+        with (from ``generator`` when not given): depth 1 reads ``u[:, ::n_complete, 0]``.
         -> stacks ``(N, n, D)``, log-probabilities ``(N, n)`` (untempered, all K codes),
         with ``n = n_coarse * n_complete``.
         """
@@ -192,15 +203,17 @@ class Prior(nn.Module):
         temps, tops = per_depth(temperature, D), per_depth(top, D)
         h = self._state(obs, ctx, pad, cur)
         N, n = h.shape[0], n_coarse * n_complete
+        if u is None:
+            u = torch.rand(N, n, D, generator=generator, device=h.device)
         logits = self.head_logits(h, torch.zeros_like(h), 0)
-        k1 = top_k_temp_cat(logits, temps[0], tops[0], generator, n_coarse)  # (N, n_coarse)
+        k1 = top_k_temp_cat(logits, temps[0], tops[0], u=u[:, ::n_complete, 0])  # (N, M)
         k1 = k1.repeat_interleave(n_complete, 1)  # (N, n)
         logp = F.log_softmax(logits, -1).gather(-1, k1)
         h = h.unsqueeze(1).expand(N, n, -1)
         codes, partial = [k1], self.code_emb(k1)
         for l in range(1, D):
             logits = self.head_logits(h, partial, l)
-            k = top_k_temp_cat(logits, temps[l], tops[l], generator).squeeze(-1)
+            k = top_k_temp_cat(logits, temps[l], tops[l], u=u[..., l : l + 1]).squeeze(-1)
             logp = logp + F.log_softmax(logits, -1).gather(-1, k.unsqueeze(-1)).squeeze(-1)
             codes.append(k)
             partial = partial + self.code_emb(k)
@@ -235,3 +248,45 @@ class Prior(nn.Module):
         model = cls(load_config(PriorConfig, ckpt["config"], expect, "prior"))
         model.load_state_dict(ckpt["model"])
         return model
+
+
+# --------------------------------------------------------------------------- planner adapter
+
+
+class LatentModel:
+    """The frozen RQ-VAE + prior as the planner's ``mcts.PlannerModel``.
+
+    Rows are decision nodes (obs in env units, context stacks, pads). The decoder is causal,
+    so the current token's G^(L) and macro-action come from (context, current) alone, and the
+    next token's G and observation from (context, current, outcome).
+    """
+
+    def __init__(self, rqvae_model, prior_model: Prior):
+        check_compatible(prior_model.cfg, rqvae_model.cfg)
+        self.rq, self.prior = rqvae_model.eval(), prior_model.eval()
+
+    def sample(self, obs, ctx, pad, n_coarse, n_complete, u, temperature, top, cur=None):
+        return self.prior.sample(obs, ctx, pad, n_coarse, n_complete, temperature, top,
+                                 cur=cur, u=u)  # fmt: skip
+
+    def greedy(self, obs, ctx, pad):
+        return self.prior.greedy(obs, ctx, pad)
+
+    def _decode(self, obs, ctx, pad, *stacks):
+        codes = torch.cat([ctx, *(s.unsqueeze(1) for s in stacks)], 1)
+        pad = torch.cat([pad, torch.zeros(pad.shape[0], len(stacks), dtype=torch.bool,
+                                          device=pad.device)], 1)  # fmt: skip
+        return self.rq.fields(self.rq.decode(codes, pad, obs))
+
+    @torch.no_grad()
+    def current_return(self, obs, ctx, pad, stack):
+        return self._decode(obs, ctx, pad, stack)["GL"][:, -1]
+
+    @torch.no_grad()
+    def decode_next(self, obs, ctx, pad, stack, outcome):
+        f = self._decode(obs, ctx, pad, stack, outcome)
+        return f["G"][:, -1], f["obs"][:, -1]
+
+    @torch.no_grad()
+    def macro_action(self, obs, ctx, pad, stack):
+        return self._decode(obs, ctx, pad, stack)["actions"][:, -1].clamp(-1.0, 1.0)

@@ -1,0 +1,381 @@
+"""Pre-constructed latent search tree and P-UCT planning over it.
+
+Paper: Sec. 3.3 "Latent Search Tree", "Policy-guided selection" (the P-UCT formula),
+"Parallel expansion and backpropagation"; App. A, Alg. "Pre-constructing the Latent Search
+Space" (``build_tree`` follows it step by step) and ``SampleStack``.
+
+A decision node is ``(o, ctx)``: an observation and the last c code stacks. An edge out of it
+is a code stack k. Its score is ``mean_n [G^(L)(k) + gamma^L G(y_next^n)]`` over N outcome
+stacks sampled from the prior and decoded; the successor node is ``(mean_n o_next^n,
+ctx[1:] + [k])``. The tree is built level by level, every stage of a level one batched model
+call over all nodes of all R roots, then searched with P-UCT for a fixed number of
+iterations, vectorized over the R trees, in numpy.
+
+This file imports no model: the planner talks to the RQ-VAE + prior through
+``PlannerModel`` (the real adapter lives in ``evaluate.py``; the tests use a fake).
+
+Shapes: ``R`` roots (parallel episodes), ``W`` nodes of a level per root, ``S`` candidates per
+node, ``N`` outcomes, ``D`` depth, ``c`` context length, ``Nn`` nodes per tree (flat).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+
+@dataclass
+class PlannerConfig:
+    n_coarse: int = 16
+    """M: depth-1 samples at the root."""
+    n_completions: int = 1
+    """J: residual completions per coarse sample (paper: 1 for D = 1, 4 for Adroit)."""
+    n_outcomes: int = 4
+    """N: outcome stacks sampled per candidate to score it."""
+    n_proposals: int = 4
+    """B: stacks proposed per node below the root."""
+    tree_depth: int = 3
+    """H: tree levels = primitive planning horizon / L (paper: 9 / 3). 0 = no search."""
+    keep_frac: float = 0.5
+    """kappa_keep: fraction of a node's (distinct) candidates kept (paper: 50 % / 10 %)."""
+    iterations: int = 100
+    """MCTS iterations over the cached tree."""
+    c1: float = 1.25
+    c2: float = 19652.0
+    puct_temperature: float = 2.0
+    """T of the P-UCT prior softmax(l / T) (paper: 2 MuJoCo, 1 Adroit)."""
+    gamma: float = 0.99
+    macro_len: int = 3
+    """L, for the gamma^L discount between macro steps."""
+    sample_temperature: tuple[float, ...] = (1.0,)
+    """xi per depth for TopKTempCat (one value = all depths)."""
+    sample_top: tuple[float, ...] = (0.25,)
+    """rho per depth: codes kept by TopKTempCat, a fraction of K (< 1) or a count."""
+
+
+PLANNER_PRESETS = {
+    "paper": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
+                  keep_frac=0.5, iterations=100, puct_temperature=2.0),
+    "paper-adroit": dict(n_coarse=16, n_completions=4, n_outcomes=4, n_proposals=4,
+                         tree_depth=3, keep_frac=0.1, iterations=100, puct_temperature=1.0),
+    "cpu": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
+                keep_frac=0.5, iterations=100, puct_temperature=2.0),
+    "tiny": dict(n_coarse=4, n_completions=1, n_outcomes=2, n_proposals=2, tree_depth=2,
+                 keep_frac=0.5, iterations=10),
+}  # fmt: skip
+
+
+class PlannerModel(Protocol):
+    """What the planner calls. Rows are decision nodes: obs ``(N, obs_dim)`` (env units),
+    ctx ``(N, c, D)`` long, pad ``(N, c)`` bool (left pads before the episode start)."""
+
+    def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int, u, temperature, top,
+               cur=None):  # fmt: skip
+        """Stacks ``(N, n, D)`` and untempered log-probs ``(N, n)`` drawn with uniforms ``u``
+        ``(N, n, D)``; with ``cur`` ``(N, D)``, outcome stacks of the next step."""
+
+    def greedy(self, obs, ctx, pad):
+        """Argmax stack per depth ``(N, D)``."""
+
+    def current_return(self, obs, ctx, pad, stack):
+        """Decoded G^(L) of the current token ``(N,)`` for stacks ``(N, D)``."""
+
+    def decode_next(self, obs, ctx, pad, stack, outcome):
+        """Decoded G ``(N,)`` and observation ``(N, obs_dim)`` of the next token."""
+
+    def macro_action(self, obs, ctx, pad, stack):
+        """Decoded macro-action ``(N, L, act_dim)`` of the current token."""
+
+
+# --------------------------------------------------------------------------- the cached tree
+
+
+@dataclass
+class Tree:
+    """R trees in flat numpy storage. Node 0 is the root; node i > 0 is also the edge from
+    ``parent[i]``. Children of a level-(h-1) node are one contiguous slot range of level h,
+    ``first_child[i] : first_child[i] + n_slots[level[i] + 1]``; invalid slots (not kept,
+    duplicates) have ``valid = False``. Arrays are ``(R, Nn)`` unless noted."""
+
+    parent: np.ndarray
+    first_child: np.ndarray  # (Nn,) the same layout in every tree
+    level: np.ndarray  # (Nn,)
+    n_slots: list  # child slots per node, per level (index 0 unused)
+    valid: np.ndarray
+    stack: np.ndarray  # (R, Nn, D)
+    logit: np.ndarray  # prior log-probability of the edge's stack
+    GL: np.ndarray  # decoded G^(L) of the edge
+    score: np.ndarray  # mean_n (G^(L) + gamma^L G(next)): leaf value and initial Q
+    prior: np.ndarray  # softmax(logit / T) over the valid siblings
+    Q: np.ndarray
+    N: np.ndarray
+    obs: torch.Tensor | None = field(default=None, repr=False)  # (R, Nn, obs_dim), device
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.n_slots) - 1
+
+    def children(self, node: np.ndarray) -> np.ndarray:
+        """Child slot indices ``(R, S)`` of one node per tree ``node`` ``(R,)``."""
+        S = self.n_slots[self.level[node[0]] + 1]
+        return self.first_child[node][:, None] + np.arange(S)
+
+
+def keep_count(n_candidates, keep_frac: float):
+    """``max(1, ceil(keep_frac * n))`` (DESIGN.md "Keeping and duplicates")."""
+    return np.maximum(1, np.ceil(keep_frac * np.asarray(n_candidates) - 1e-9)).astype(int)
+
+
+def first_occurrence(stacks: torch.Tensor) -> torch.Tensor:
+    """stacks ``(P, S, D)`` -> ``(P, S)`` True where a stack did not occur earlier in its row."""
+    same = (stacks.unsqueeze(2) == stacks.unsqueeze(1)).all(-1)  # (P, S, S)
+    earlier = torch.tril(torch.ones_like(same[0]), diagonal=-1)
+    return ~(same & earlier).any(-1)
+
+
+def uniforms(generators, shape) -> torch.Tensor:
+    """One draw of ``shape`` per root from its own generator -> ``(R, *shape)``: the tree of
+    a root does not depend on which other roots share its batch."""
+    return torch.stack([torch.rand(shape, generator=g) for g in generators])
+
+
+def expand_level(model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, n_complete,
+                 generators):  # fmt: skip
+    """Propose, score and keep children for every node of one level of all R trees.
+
+    obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``.
+    Each stage is one model call over all ``R * W`` nodes. Returns per kept child slot
+    ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
+    children's obs, ctx, pad.
+    """
+    R, W, c, D = ctx.shape
+    S, No = n_coarse * n_complete, cfg.n_outcomes
+    dev = obs.device
+    flat = lambda x, n: x.reshape(R * W, *x.shape[2:]).repeat_interleave(n, 0)
+    # 1. candidates: S stacks per node (Alg. step 1: M x J at the root, B below)
+    u = uniforms(generators, (W, S, D)).reshape(R * W, S, D).to(dev)
+    stacks, logit = model.sample(flat(obs, 1), flat(ctx, 1), flat(pad, 1), n_coarse, n_complete,
+                                 u, cfg.sample_temperature, cfg.sample_top)  # fmt: skip
+    ok = first_occurrence(stacks) & parent_ok.reshape(R * W, 1).to(dev)  # (R*W, S)
+    st = stacks.reshape(R * W * S, D)
+    o1, c1, p1 = flat(obs, S), flat(ctx, S), flat(pad, S)
+    # 2. G^(L) of each candidate, from the decoder's current-step head
+    GL = model.current_return(o1, c1, p1, st)  # (R*W*S,)
+    # 3. N outcome stacks per candidate from the prior, 4. decoded
+    u = uniforms(generators, (W * S, No, D)).reshape(R * W * S, No, D).to(dev)
+    outcome, _ = model.sample(o1, c1, p1, No, 1, u, cfg.sample_temperature, cfg.sample_top,
+                              cur=st)  # fmt: skip
+    rep = lambda x: x.repeat_interleave(No, 0)
+    G_next, obs_next = model.decode_next(rep(o1), rep(c1), rep(p1), rep(st),
+                                         outcome.reshape(-1, D))  # fmt: skip
+    gL = cfg.gamma**cfg.macro_len
+    # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
+    # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
+    score = (GL.unsqueeze(1) + gL * G_next.reshape(-1, No)).mean(1).reshape(R * W, S)
+    child_obs = obs_next.reshape(R * W, S, No, -1).mean(2)
+    # keep the top max(1, ceil(kappa * distinct)) of each node, best first
+    K = int(keep_count(S, cfg.keep_frac))
+    ranked = torch.where(ok, score, torch.full_like(score, -torch.inf))
+    order = torch.sort(ranked, stable=True, dim=1, descending=True).indices[:, :K]  # (R*W, K)
+    n_keep = torch.as_tensor(keep_count(ok.sum(1).cpu().numpy(), cfg.keep_frac), device=dev)
+    keep_ok = (torch.arange(K, device=dev) < n_keep.unsqueeze(1)) & ok.gather(1, order)
+    pick = lambda x: x.reshape(R * W, S, *x.shape[2:]).gather(
+        1, order.reshape(R * W, K, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:])
+    )
+    kept_stack = pick(stacks)  # (R*W, K, D)
+    host = (
+        torch.cat(
+            [
+                pick(logit.unsqueeze(-1)),
+                pick(GL.reshape(R * W, S, 1)),
+                pick(score.unsqueeze(-1)),
+                keep_ok.unsqueeze(-1).float(),
+                kept_stack.float(),
+            ],
+            -1,
+        )
+        .reshape(R, W * K, 4 + D)
+        .cpu()
+        .numpy()
+    )  # one device->host copy per level
+    child_ctx = torch.cat([flat(ctx, 1).unsqueeze(1).expand(-1, K, -1, -1)[:, :, 1:],
+                           kept_stack.unsqueeze(2)], 2)  # fmt: skip
+    child_pad = torch.cat([flat(pad, 1).unsqueeze(1).expand(-1, K, -1)[:, :, 1:],
+                           torch.zeros(R * W, K, 1, dtype=torch.bool, device=dev)], 2)  # fmt: skip
+    return dict(
+        logit=host[..., 0], GL=host[..., 1], score=host[..., 2], valid=host[..., 3] > 0.5,
+        stack=host[..., 4:].astype(np.int64), K=K,
+        obs=pick(child_obs).reshape(R, W * K, -1), ctx=child_ctx.reshape(R, W * K, c, D),
+        pad=child_pad.reshape(R, W * K, c),
+    )  # fmt: skip
+
+
+@torch.no_grad()
+def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> Tree:
+    """App. A "Pre-constructing the Latent Search Space" for R roots at once.
+
+    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``; ``generators`` one
+    ``torch.Generator`` per root. Level 1 proposes M x J stacks per root, levels 2..H
+    propose B per node; every candidate is scored over N outcomes and the top kappa kept.
+    """
+    R, c, D = ctx.shape
+    levels = []
+    o, cx, pd = obs.unsqueeze(1), ctx.unsqueeze(1), pad.unsqueeze(1)
+    ok = torch.ones(R, 1, dtype=torch.bool)
+    for h in range(1, cfg.tree_depth + 1):
+        M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators)
+        levels.append(lv)
+        o, cx, pd, ok = lv["obs"], lv["ctx"], lv["pad"], torch.from_numpy(lv["valid"])
+    # flatten the levels: root, level 1, level 2, ...
+    widths = [1] + [lv["valid"].shape[1] for lv in levels]
+    offsets = np.cumsum([0] + widths)
+    Nn = offsets[-1]
+    level = np.concatenate([np.full(w, h) for h, w in enumerate(widths)])
+    n_slots = [0] + [lv["K"] for lv in levels]
+    first_child = np.full(Nn, -1)
+    parent = np.full(Nn, -1)
+    for h in range(1, len(widths)):
+        slots = np.arange(widths[h - 1])
+        first_child[offsets[h - 1] + slots] = offsets[h] + slots * n_slots[h]
+        parent[offsets[h] : offsets[h + 1]] = offsets[h - 1] + np.arange(widths[h]) // n_slots[h]
+    cat = lambda key, fill: np.concatenate(
+        [np.full((R, 1) + levels[0][key].shape[2:], fill, levels[0][key].dtype)]
+        + [lv[key] for lv in levels], 1)  # fmt: skip
+    valid = cat("valid", False)
+    logit = cat("logit", 0.0)
+    tree = Tree(
+        parent=np.broadcast_to(parent, (R, Nn)).copy(), first_child=first_child, level=level,
+        n_slots=n_slots, valid=valid, stack=cat("stack", 0), logit=logit, GL=cat("GL", 0.0),
+        score=cat("score", 0.0),
+        prior=sibling_softmax(logit, valid, widths, n_slots, cfg.puct_temperature),
+        Q=cat("score", 0.0).astype(np.float64), N=np.zeros((R, Nn), np.int64),
+        obs=torch.cat([obs.unsqueeze(1)] + [lv["obs"] for lv in levels], 1),
+    )  # fmt: skip
+    return tree
+
+
+def sibling_softmax(logit, valid, widths, n_slots, temperature):
+    """``softmax(l / T)`` over each node's valid children -> ``(R, Nn)``, 0 where invalid.
+
+    Siblings are contiguous, so level h reshapes to ``(R, widths[h-1], n_slots[h])``."""
+    R = logit.shape[0]
+    x = np.where(valid, logit / temperature, -np.inf)
+    out = np.zeros(x.shape, dtype=np.float64)
+    start = 1
+    for h in range(1, len(widths)):
+        xs = x[:, start : start + widths[h]].reshape(R, widths[h - 1], n_slots[h])
+        m = xs.max(-1, keepdims=True)
+        e = np.exp(xs - np.where(np.isfinite(m), m, 0.0))  # exp(-inf) = 0 for invalid
+        p = e / np.maximum(e.sum(-1, keepdims=True), 1e-300)
+        out[:, start : start + widths[h]] = p.reshape(R, -1)
+        start += widths[h]
+    return out
+
+
+def puct_scores(q, n_parent, n_child, prior, c1: float, c2: float):
+    """Sec. 3.3 P-UCT: ``Q + (c1 + log((N(s) + c2 + 1) / c2)) * sqrt(N(s)) / (1 + N(s,a)) * pi``.
+
+    q, n_child, prior ``(R, S)``; n_parent ``(R,)``."""
+    n_parent = np.asarray(n_parent, np.float64)[:, None]
+    explore = (c1 + np.log((n_parent + c2 + 1) / c2)) * np.sqrt(n_parent) / (1 + n_child)
+    return q + explore * prior
+
+
+def minmax(q, valid):
+    """Per-tree min-max normalization of Q to [0, 1] over the valid edges (0 if all equal)."""
+    lo = np.where(valid, q, np.inf).min(1, keepdims=True)
+    hi = np.where(valid, q, -np.inf).max(1, keepdims=True)
+    span = hi - lo
+    return np.where(span > 1e-12, (q - lo) / np.where(span > 1e-12, span, 1.0), 0.0)
+
+
+def backup(Q, N, GL, score, path, discount: float):
+    """Back one iteration's values up its paths, in place, with incremental averages.
+
+    path ``(R, H)`` node indices root-down, -1 past the leaf. The leaf edge's value is its
+    score; an edge above it gets ``G^(L) + discount * (value of the edge below)``.
+    -> the value backed up through each path position ``(R, H)`` (0 where -1).
+    """
+    R, H = path.shape
+    rows = np.arange(R)
+    values = np.zeros((R, H))
+    value = np.zeros(R)
+    below = np.zeros(R, dtype=bool)  # is there a visited edge under this one
+    for h in range(H - 1, -1, -1):
+        on = path[:, h] >= 0
+        r, idx = rows[on], path[on, h]
+        value[on] = np.where(below[on], GL[r, idx] + discount * value[on], score[r, idx])
+        N[r, idx] += 1
+        Q[r, idx] += (value[on] - Q[r, idx]) / N[r, idx]
+        values[on, h] = value[on]
+        below |= on
+    return values
+
+
+def search(tree: Tree, cfg: PlannerConfig, iterations: int | None = None) -> Tree:
+    """P-UCT over the cached tree, all R trees in lockstep (numpy, no model calls)."""
+    iterations = cfg.iterations if iterations is None else iterations
+    R = tree.Q.shape[0]
+    rows = np.arange(R)
+    H = tree.num_levels
+    discount = cfg.gamma**cfg.macro_len
+    for _ in range(iterations):
+        # NOTE(deviation): the paper does not say how Q enters P-UCT; c1 = 1.25, c2 = 19652
+        # assume values in [0, 1], so Q is min-max normalized per tree (MuZero practice).
+        qn = minmax(tree.Q, tree.valid)
+        node = np.zeros(R, dtype=np.int64)
+        alive = np.ones(R, dtype=bool)
+        path = np.full((R, H), -1, dtype=np.int64)
+        for h in range(H):  # every tree is at the same level: the tree has H full levels
+            kids = tree.children(node)  # (R, S)
+            ok = tree.valid[rows[:, None], kids]
+            alive &= ok.any(1)  # a node without kept children is a leaf
+            if not alive.any():
+                break
+            n = tree.N[rows[:, None], kids]
+            u = puct_scores(qn[rows[:, None], kids], n.sum(1), n,
+                            tree.prior[rows[:, None], kids], cfg.c1, cfg.c2)  # fmt: skip
+            node = kids[rows, np.where(ok, u, -np.inf).argmax(1)]
+            path[:, h] = np.where(alive, node, -1)
+        backup(tree.Q, tree.N, tree.GL, tree.score, path, discount)
+    return tree
+
+
+# --------------------------------------------------------------------------- acting
+
+
+@dataclass
+class Plan:
+    stack: torch.Tensor  # (R, D) the chosen root stack
+    actions: torch.Tensor  # (R, L, act_dim) its decoded macro-action
+    visits: np.ndarray | None  # (R, S) root visit counts (None without search)
+    q: np.ndarray | None  # (R, S) root Q values
+    root_stacks: np.ndarray | None  # (R, S, D)
+    tree: Tree | None = None
+
+
+def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> Plan:
+    """Build the tree, search it, pick the root child with the most visits (ties: higher Q).
+
+    ``tree_depth == 0`` is the paper's H = 0 ablation: the prior's greedy stack, no search.
+    """
+    if len(generators) != obs.shape[0]:
+        raise ValueError(f"need one generator per root: {len(generators)} for {obs.shape[0]}")
+    if cfg.tree_depth == 0:
+        stack = model.greedy(obs, ctx, pad)
+        return Plan(stack, model.macro_action(obs, ctx, pad, stack), None, None, None)
+    tree = search(build_tree(model, obs, ctx, pad, cfg, generators), cfg)
+    kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
+    rows = np.arange(obs.shape[0])[:, None]
+    ok = tree.valid[rows, kids]
+    visits = np.where(ok, tree.N[rows, kids], -1)
+    q = tree.Q[rows, kids]
+    # most visits, ties broken by the higher Q
+    best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
+    stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
+    return Plan(stack, model.macro_action(obs, ctx, pad, stack), np.where(ok, visits, 0), q,
+                tree.stack[rows, kids], tree)  # fmt: skip

@@ -1,0 +1,239 @@
+import numpy as np
+import torch
+
+import mcts
+import prior
+import rqvae
+
+
+class Fake:
+    """An analytic PlannerModel with D = 1. A stack's code k has G^(L) = value[k % len] and
+    prior log-probability logp[k % len]; outcomes add ``next_scale * value[outcome % len]``.
+    Codes are drawn as floor(u * K): with a huge K no two samples ever repeat."""
+
+    def __init__(self, value, logp=None, K=2**30, next_scale=0.0, obs_dim=2):
+        self.value = torch.as_tensor(value, dtype=torch.float64)
+        self.logp = torch.zeros_like(self.value) if logp is None else torch.as_tensor(logp).double()
+        self.K, self.next_scale, self.obs_dim = K, next_scale, obs_dim
+        self.calls = []
+
+    def _v(self, k):
+        return self.value[k % len(self.value)]
+
+    def sample(self, obs, ctx, pad, n_coarse, n_complete, u, temperature, top, cur=None):
+        k = (u[..., 0] * self.K).long()
+        k = k[:, ::n_complete].repeat_interleave(n_complete, 1).unsqueeze(-1)
+        self.calls.append(("sample", k.clone(), cur))
+        return k, self.logp[k[..., 0] % len(self.logp)].float()
+
+    def greedy(self, obs, ctx, pad):
+        return torch.zeros(obs.shape[0], 1, dtype=torch.long)
+
+    def current_return(self, obs, ctx, pad, stack):
+        return self._v(stack[:, 0]).float()
+
+    def decode_next(self, obs, ctx, pad, stack, outcome):
+        G = self.next_scale * self._v(outcome[:, 0]).float()
+        return G, obs + stack.float()  # the next observation remembers the path
+
+    def macro_action(self, obs, ctx, pad, stack):
+        return stack.float().unsqueeze(-1).expand(-1, 3, 2)
+
+
+def roots(R, c=2, obs_dim=2):
+    return (
+        torch.zeros(R, obs_dim),
+        torch.zeros(R, c, 1, dtype=torch.long),
+        torch.ones(R, c, dtype=bool),
+    )
+
+
+def gens(seeds):
+    return [torch.Generator().manual_seed(s) for s in seeds]
+
+
+def cfg(**kw):
+    return mcts.PlannerConfig(**{**mcts.PLANNER_PRESETS["paper"], **kw})
+
+
+def test_node_counts_and_keeping():
+    model = Fake(np.random.default_rng(0).normal(size=997))
+    obs, ctx, pad = roots(3)
+    tree = mcts.build_tree(model, obs, ctx, pad, cfg(), gens([0, 1, 2]))
+    # M*J = 16 distinct -> keep 8; B = 4 -> keep 2 per node
+    assert tree.n_slots == [0, 8, 2, 2]
+    for h, n in ((1, 8), (2, 16), (3, 32)):
+        assert (tree.valid[:, tree.level == h].sum(1) == n).all()
+    # every kept root child scores at least as high as every dropped candidate
+    cand = model.calls[0][1].reshape(3, 16)
+    scores = model._v(cand)
+    kept = torch.from_numpy(tree.stack[:, tree.level == 1, 0])
+    for r in range(3):
+        kept_scores = model._v(kept[r])
+        dropped = [s for k, s in zip(cand[r], scores[r]) if k not in kept[r]]
+        assert min(kept_scores) >= max(dropped)
+    # every node's context slides: the child's last context stack is its edge
+    assert (tree.parent[:, tree.level == 2] >= 1).all()
+
+
+def test_duplicates_merged_before_keeping():
+    model = Fake([0.0, 1.0, 2.0], K=3)  # only 3 distinct stacks exist
+    obs, ctx, pad = roots(2)
+    tree = mcts.build_tree(model, obs, ctx, pad, cfg(tree_depth=1), gens([0, 1]))
+    kids = tree.stack[:, tree.valid[0] | tree.valid[1]]
+    assert (tree.valid[:, tree.level == 1].sum(1) == 2).all()  # ceil(0.5 * 3)
+    for r in range(2):
+        ks = tree.stack[r, tree.valid[r], 0]
+        assert len(set(ks.tolist())) == len(ks) and set(ks.tolist()) == {1, 2}
+    assert kids.shape[-1] == 1
+    np.testing.assert_allclose(tree.prior[:, tree.valid[0]].sum(1), 1.0)
+
+
+def test_keep_count_rounding():
+    assert mcts.keep_count(16, 0.5) == 8
+    assert mcts.keep_count(4, 0.1) == 1
+    assert mcts.keep_count(3, 0.5) == 2
+    assert mcts.keep_count(64, 0.1) == 7
+
+
+def test_visits_sum_and_q_is_the_mean_of_backed_up_values(monkeypatch):
+    model = Fake(np.random.default_rng(1).normal(size=101), next_scale=0.5)
+    obs, ctx, pad = roots(2)
+    c = cfg(iterations=60)
+    tree = mcts.build_tree(model, obs, ctx, pad, c, gens([3, 4]))
+    init_q = tree.Q.copy()
+    record = []
+    original = mcts.backup
+
+    def spy(Q, N, GL, score, path, discount):
+        values = original(Q, N, GL, score, path, discount)
+        record.append((path.copy(), values.copy()))
+        return values
+
+    monkeypatch.setattr(mcts, "backup", spy)
+    mcts.search(tree, c)
+    root_kids = tree.level == 1
+    assert (tree.N[:, root_kids].sum(1) == 60).all()
+    sums = np.zeros_like(tree.Q)
+    for path, values in record:
+        for h in range(path.shape[1]):
+            on = path[:, h] >= 0
+            np.add.at(sums, (np.flatnonzero(on), path[on, h]), values[on, h])
+    seen = tree.N > 0
+    np.testing.assert_allclose(tree.Q[seen], sums[seen] / tree.N[seen])
+    np.testing.assert_array_equal(tree.Q[~seen], init_q[~seen])  # untouched: Q = score
+    # a parent's visits equal the sum of its children's
+    for node in np.flatnonzero(tree.level[:] == 1):
+        kids = tree.first_child[node] + np.arange(tree.n_slots[2])
+        np.testing.assert_array_equal(tree.N[:, node], tree.N[:, kids].sum(1))
+
+
+def test_backup_values_by_hand():
+    Q = np.array([[0.0, 5.0, 5.0, 5.0]])
+    N = np.zeros((1, 4), dtype=np.int64)
+    GL = np.array([[0.0, 1.0, 2.0, 0.0]])
+    score = np.array([[0.0, 10.0, 20.0, 30.0]])
+    values = mcts.backup(Q, N, GL, score, np.array([[1, 2]]), discount=0.5)
+    np.testing.assert_allclose(values, [[1 + 0.5 * 20, 20]])
+    np.testing.assert_allclose(Q[0], [0, 11, 20, 5])
+    mcts.backup(Q, N, GL, score, np.array([[1, -1]]), discount=0.5)  # 1 is now a leaf
+    np.testing.assert_allclose(Q[0, 1], (11 + 10) / 2)
+    assert N[0].tolist() == [0, 2, 1, 0]
+
+
+def test_puct_scores_by_hand_and_no_nan():
+    q = np.array([[0.2, 0.9]])
+    n = np.array([[3, 1]])
+    p = np.array([[0.7, 0.3]])
+    Ns = 4
+    c1, c2 = 1.25, 19652.0
+    expect = q + (c1 + np.log((Ns + c2 + 1) / c2)) * np.sqrt(Ns) / (1 + n) * p
+    np.testing.assert_allclose(mcts.puct_scores(q, [Ns], n, p, c1, c2), expect)
+    assert np.isfinite(
+        mcts.puct_scores(np.zeros((1, 1)), [0], np.zeros((1, 1)), np.ones((1, 1)), c1, c2)
+    ).all()
+    qn = mcts.minmax(np.full((2, 5), 3.0), np.ones((2, 5), bool))
+    assert np.isfinite(qn).all() and (qn == 0).all()
+    # a tree whose nodes each keep one child searches without NaN
+    model = Fake([1.0, 1.0])
+    obs, ctx, pad = roots(1)
+    out = mcts.plan(model, obs, ctx, pad, cfg(n_coarse=1, n_proposals=1, iterations=5), gens([0]))
+    assert np.isfinite(out.q).all() and out.visits.sum() == 5
+
+
+def root_visits(model, c, seed=0):
+    obs, ctx, pad = roots(1)
+    out = mcts.plan(model, obs, ctx, pad, c, gens([seed]))
+    kids = out.tree.children(np.zeros(1, dtype=np.int64))[0]
+    return out, out.tree.stack[0, kids, 0], out.visits[0]
+
+
+def test_uniform_prior_deterministic_returns_picks_the_best_child():
+    value = np.random.default_rng(2).normal(size=1009)
+    out, stacks, visits = root_visits(Fake(value), cfg(tree_depth=1, iterations=100))
+    best = stacks[np.argmax(value[stacks % 1009])]
+    assert out.stack[0, 0].item() == best
+
+
+def test_sharp_prior_equal_returns_follows_the_prior():
+    logp = np.zeros(1009)
+    logp[::7] = 8.0  # codes divisible by 7 are the prior's favourites
+    model = Fake(np.ones(1009), logp=logp, K=1009)
+    c = cfg(tree_depth=1, iterations=100, n_coarse=16, keep_frac=1.0, puct_temperature=1.0)
+    out, stacks, visits = root_visits(model, c, seed=5)
+    favoured = stacks % 7 == 0
+    assert favoured.any() and not favoured.all()
+    assert out.stack[0, 0].item() % 7 == 0
+    assert visits[favoured].sum() > 0.9 * visits.sum()
+
+
+def test_higher_c1_spreads_visits():
+    value = np.random.default_rng(3).normal(size=1009)
+    entropy = []
+    for c1 in (0.05, 5.0):
+        _, _, visits = root_visits(Fake(value), cfg(tree_depth=1, iterations=100, c1=c1))
+        p = visits[visits > 0] / visits.sum()
+        entropy.append(-(p * np.log(p)).sum())
+    assert entropy[1] > entropy[0] + 0.3
+
+
+def test_batch_of_roots_equals_separate_calls_and_seeds_repeat():
+    value = np.random.default_rng(4).normal(size=503)
+    c = cfg(iterations=30)
+    obs, ctx, pad = roots(3)
+    batch = mcts.plan(Fake(value, next_scale=0.3), obs, ctx, pad, c, gens([7, 8, 9]))
+    for r, seed in enumerate([7, 8, 9]):
+        one = mcts.plan(Fake(value, next_scale=0.3), obs[:1], ctx[:1], pad[:1], c, gens([seed]))
+        np.testing.assert_array_equal(one.tree.stack[0], batch.tree.stack[r])
+        np.testing.assert_array_equal(one.tree.N[0], batch.tree.N[r])
+        np.testing.assert_allclose(one.tree.Q[0], batch.tree.Q[r])
+        assert torch.equal(one.stack[0], batch.stack[r])
+    again = mcts.plan(Fake(value, next_scale=0.3), obs, ctx, pad, c, gens([7, 8, 9]))
+    np.testing.assert_array_equal(again.tree.stack, batch.tree.stack)
+    assert torch.equal(again.stack, batch.stack)
+
+
+def test_tree_depth_zero_is_greedy():
+    obs, ctx, pad = roots(2)
+    out = mcts.plan(Fake([1.0]), obs, ctx, pad, cfg(tree_depth=0), gens([0, 1]))
+    assert out.tree is None and (out.stack == 0).all() and out.actions.shape == (2, 3, 2)
+
+
+def test_real_models_plan_without_shape_errors():
+    torch.manual_seed(0)
+    rq_cfg = rqvae.RQVAEConfig(obs_dim=5, act_dim=2, macro_len=3, context_len=4,
+                               **{**rqvae.RQVAE_PRESETS["tiny"], "depth": 2})  # fmt: skip
+    pr_cfg = prior.PriorConfig(obs_dim=5, codebook_size=rq_cfg.codebook_size, depth=2,
+                               context_len=4, **prior.PRIOR_PRESETS["tiny"])  # fmt: skip
+    model = prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
+    R = 3
+    obs = torch.randn(R, 5)
+    ctx = torch.randint(rq_cfg.codebook_size, (R, 4, 2))
+    pad = torch.tensor([[True, True, False, False], [False] * 4, [True] * 4])
+    c = mcts.PlannerConfig(**{**mcts.PLANNER_PRESETS["tiny"], "n_completions": 2, "macro_len": 3})
+    out = mcts.plan(model, obs, ctx, pad, c, gens(range(R)))
+    assert out.stack.shape == (R, 2) and out.actions.shape == (R, 3, 2)
+    assert out.actions.abs().max() <= 1.0
+    assert out.visits.sum(1).tolist() == [c.iterations] * R
+    greedy = mcts.plan(model, obs, ctx, pad, mcts.PlannerConfig(tree_depth=0), gens(range(R)))
+    assert greedy.stack.shape == (R, 2)
