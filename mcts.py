@@ -69,25 +69,32 @@ PLANNER_PRESETS = {
 
 
 class PlannerModel(Protocol):
-    """What the planner calls. Rows are decision nodes: obs ``(N, obs_dim)`` (env units),
-    ctx ``(N, c, D)`` long, pad ``(N, c)`` bool (left pads before the episode start)."""
+    """What the planner calls. ``node`` takes decision nodes -- obs ``(P, obs_dim)`` (env
+    units), ctx ``(P, c, D)`` long, pad ``(P, c)`` bool (left pads before the episode start)
+    -- and returns an opaque per-node state (the real model caches the context's keys and
+    values there); every other call is about candidates of those P nodes."""
 
-    def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int, u, temperature, top,
-               cur=None):  # fmt: skip
-        """Stacks ``(N, n, D)`` and untempered log-probs ``(N, n)`` drawn with uniforms ``u``
-        ``(N, n, D)``; with ``cur`` ``(N, D)``, outcome stacks of the next step."""
+    def node(self, obs, ctx, pad):
+        """Per-node state for the calls below."""
 
-    def greedy(self, obs, ctx, pad):
-        """Argmax stack per depth ``(N, D)``."""
+    def sample(self, node, n_coarse: int, n_complete: int, u, temperature, top):
+        """Candidate stacks ``(P, S, D)`` and untempered log-probs ``(P, S)``, drawn with
+        uniforms ``u`` ``(P, S, D)``; ``S = n_coarse * n_complete`` (Alg. SampleStack)."""
 
-    def current_return(self, obs, ctx, pad, stack):
-        """Decoded G^(L) of the current token ``(N,)`` for stacks ``(N, D)``."""
+    def greedy(self, node):
+        """Argmax stack per depth ``(P, D)``."""
 
-    def decode_next(self, obs, ctx, pad, stack, outcome):
-        """Decoded G ``(N,)`` and observation ``(N, obs_dim)`` of the next token."""
+    def current_return(self, node, stacks):
+        """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``."""
 
-    def macro_action(self, obs, ctx, pad, stack):
-        """Decoded macro-action ``(N, L, act_dim)`` of the current token."""
+    def sample_outcomes(self, node, stacks, n: int, u, temperature, top):
+        """n next-step stacks per candidate ``(P, S, n, D)``; u ``(P, S, n, D)``."""
+
+    def decode_next(self, node, stacks, outcomes):
+        """Decoded G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token."""
+
+    def macro_action(self, node, stack):
+        """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``."""
 
 
 # --------------------------------------------------------------------------- the cached tree
@@ -147,53 +154,46 @@ def expand_level(model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, 
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``.
-    Each stage is one model call over all ``R * W`` nodes. Returns per kept child slot
+    Each stage is one model call over all ``P = R * W`` nodes. Returns per kept child slot
     ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
     children's obs, ctx, pad.
     """
     R, W, c, D = ctx.shape
-    S, No = n_coarse * n_complete, cfg.n_outcomes
+    P, S, No = R * W, n_coarse * n_complete, cfg.n_outcomes
     dev = obs.device
-    flat = lambda x, n: x.reshape(R * W, *x.shape[2:]).repeat_interleave(n, 0)
-    # 1. candidates: S stacks per node (Alg. step 1: M x J at the root, B below)
-    u = uniforms(generators, (W, S, D)).reshape(R * W, S, D).to(dev)
-    stacks, logit = model.sample(flat(obs, 1), flat(ctx, 1), flat(pad, 1), n_coarse, n_complete,
-                                 u, cfg.sample_temperature, cfg.sample_top)  # fmt: skip
-    ok = first_occurrence(stacks) & parent_ok.reshape(R * W, 1).to(dev)  # (R*W, S)
-    st = stacks.reshape(R * W * S, D)
-    o1, c1, p1 = flat(obs, S), flat(ctx, S), flat(pad, S)
-    # 2. G^(L) of each candidate, from the decoder's current-step head
-    GL = model.current_return(o1, c1, p1, st)  # (R*W*S,)
+    node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c))
+    xi, rho = cfg.sample_temperature, cfg.sample_top
+    # 1. S candidate stacks per node (Alg. step 1: M x J at the root, B below)
+    u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
+    stacks, logit = model.sample(node, n_coarse, n_complete, u, xi, rho)  # (P, S, D), (P, S)
+    ok = first_occurrence(stacks) & parent_ok.reshape(P, 1).to(dev)  # duplicates merged
+    # 2. G^(L) of each candidate from the decoder's current-step head
+    GL = model.current_return(node, stacks)  # (P, S)
     # 3. N outcome stacks per candidate from the prior, 4. decoded
-    u = uniforms(generators, (W * S, No, D)).reshape(R * W * S, No, D).to(dev)
-    outcome, _ = model.sample(o1, c1, p1, No, 1, u, cfg.sample_temperature, cfg.sample_top,
-                              cur=st)  # fmt: skip
-    rep = lambda x: x.repeat_interleave(No, 0)
-    G_next, obs_next = model.decode_next(rep(o1), rep(c1), rep(p1), rep(st),
-                                         outcome.reshape(-1, D))  # fmt: skip
-    gL = cfg.gamma**cfg.macro_len
+    u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
+    outcomes = model.sample_outcomes(node, stacks, No, u, xi, rho)  # (P, S, N, D)
+    G_next, obs_next = model.decode_next(node, stacks, outcomes)  # (P, S, N), (P, S, N, o)
     # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
     # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
-    score = (GL.unsqueeze(1) + gL * G_next.reshape(-1, No)).mean(1).reshape(R * W, S)
-    child_obs = obs_next.reshape(R * W, S, No, -1).mean(2)
+    score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)  # (P, S)
+    child_obs = obs_next.mean(2)  # (P, S, obs_dim)
     # keep the top max(1, ceil(kappa * distinct)) of each node, best first
     K = int(keep_count(S, cfg.keep_frac))
     ranked = torch.where(ok, score, torch.full_like(score, -torch.inf))
-    order = torch.sort(ranked, stable=True, dim=1, descending=True).indices[:, :K]  # (R*W, K)
+    order = torch.sort(ranked, stable=True, dim=1, descending=True).indices[:, :K]  # (P, K)
     n_keep = torch.as_tensor(keep_count(ok.sum(1).cpu().numpy(), cfg.keep_frac), device=dev)
     keep_ok = (torch.arange(K, device=dev) < n_keep.unsqueeze(1)) & ok.gather(1, order)
-    pick = lambda x: x.reshape(R * W, S, *x.shape[2:]).gather(
-        1, order.reshape(R * W, K, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:])
-    )
-    kept_stack = pick(stacks)  # (R*W, K, D)
+    pick = lambda x: x.gather(1, order.view(P, K, *([1] * (x.dim() - 2))).expand(
+        -1, -1, *x.shape[2:]))  # fmt: skip
+    kept = pick(stacks)  # (P, K, D)
     host = (
         torch.cat(
             [
-                pick(logit.unsqueeze(-1)),
-                pick(GL.reshape(R * W, S, 1)),
-                pick(score.unsqueeze(-1)),
+                pick(logit).unsqueeze(-1),
+                pick(GL).unsqueeze(-1),
+                pick(score).unsqueeze(-1),
                 keep_ok.unsqueeze(-1).float(),
-                kept_stack.float(),
+                kept.float(),
             ],
             -1,
         )
@@ -201,10 +201,11 @@ def expand_level(model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, 
         .cpu()
         .numpy()
     )  # one device->host copy per level
-    child_ctx = torch.cat([flat(ctx, 1).unsqueeze(1).expand(-1, K, -1, -1)[:, :, 1:],
-                           kept_stack.unsqueeze(2)], 2)  # fmt: skip
-    child_pad = torch.cat([flat(pad, 1).unsqueeze(1).expand(-1, K, -1)[:, :, 1:],
-                           torch.zeros(R * W, K, 1, dtype=torch.bool, device=dev)], 2)  # fmt: skip
+    # successor nodes (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")
+    child_ctx = torch.cat([ctx.reshape(P, 1, c, D)[:, :, 1:].expand(-1, K, -1, -1),
+                           kept.unsqueeze(2)], 2)  # fmt: skip
+    child_pad = torch.cat([pad.reshape(P, 1, c)[:, :, 1:].expand(-1, K, -1),
+                           torch.zeros(P, K, 1, dtype=torch.bool, device=dev)], 2)  # fmt: skip
     return dict(
         logit=host[..., 0], GL=host[..., 1], score=host[..., 2], valid=host[..., 3] > 0.5,
         stack=host[..., 4:].astype(np.int64), K=K,
@@ -366,8 +367,9 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> 
     if len(generators) != obs.shape[0]:
         raise ValueError(f"need one generator per root: {len(generators)} for {obs.shape[0]}")
     if cfg.tree_depth == 0:
-        stack = model.greedy(obs, ctx, pad)
-        return Plan(stack, model.macro_action(obs, ctx, pad, stack), None, None, None)
+        node = model.node(obs, ctx, pad)
+        stack = model.greedy(node)
+        return Plan(stack, model.macro_action(node, stack), None, None, None)
     tree = search(build_tree(model, obs, ctx, pad, cfg, generators), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
@@ -377,5 +379,5 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> 
     # most visits, ties broken by the higher Q
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
-    return Plan(stack, model.macro_action(obs, ctx, pad, stack), np.where(ok, visits, 0), q,
-                tree.stack[rows, kids], tree)  # fmt: skip
+    actions = model.macro_action(model.node(obs, ctx, pad), stack)
+    return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)

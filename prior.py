@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rqvae import causal_transformer, load_config, run_causal
+from rqvae import CausalTransformer, expand_cache, load_config
 
 
 @dataclass
@@ -142,8 +142,7 @@ class Prior(nn.Module):
         self.pad = nn.Parameter(torch.randn(w) * 0.02)
         self.pos = nn.Parameter(torch.randn(cfg.seq_len, w) * 0.02)
         self.obs_emb = nn.Linear(cfg.obs_dim, w)
-        self.trunk = causal_transformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
-        self.ln = nn.LayerNorm(w)
+        self.trunk = CausalTransformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
         self.depth_emb = nn.Parameter(torch.randn(D, w) * 0.02)
         self.head = nn.Sequential(nn.Linear(3 * w, 2 * w), nn.GELU(), nn.Linear(2 * w, K))
         mean = torch.zeros(cfg.obs_dim) if obs_mean is None else torch.as_tensor(obs_mean)
@@ -151,16 +150,24 @@ class Prior(nn.Module):
         self.register_buffer("obs_mean", mean.float())
         self.register_buffer("obs_std", std.float())
 
-    def trunk_states(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor):
-        """Codes ``(B, T', D)`` of positions 0..T'-1, pad ``(B, T')``, observation in env
-        units ``(B, obs_dim)`` -> h ``(B, T'+1, w)``: ``h[:, t]`` predicts the stack at t."""
-        B, Tp, _ = codes.shape
+    def trunk_states(self, codes, pad, obs, past=None, start: int = 0, first: bool = True):
+        """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
+        ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``.
+
+        Position t reads the stack of t-1, so with ``first`` (a call from position 0) the
+        start vector is prepended and h has ``T'+1`` rows: ``h[:, t]`` predicts the stack at
+        t. With a cache ``past`` of earlier positions, h has ``T'`` rows predicting positions
+        ``start+1 ..``. -> h ``(B, T'(+1), w)``, cache.
+        """
+        B = codes.shape[0]
         e = self.code_emb(codes).sum(-2)  # (B, T', w)
         e = torch.where(pad.unsqueeze(-1), self.pad, e)
-        x = torch.cat([self.start.expand(B, 1, -1), e], 1)  # shifted by one
+        if first:
+            e = torch.cat([self.start.expand(B, 1, -1), e], 1)
+        p0 = 0 if first else start + 1
         obs_n = (obs - self.obs_mean) / self.obs_std
-        x = x + self.pos[: Tp + 1] + self.obs_emb(obs_n).unsqueeze(1)
-        return self.ln(run_causal(self.trunk, x))
+        x = e + self.pos[p0 : p0 + e.shape[1]] + self.obs_emb(obs_n).unsqueeze(1)
+        return self.trunk(x, past)
 
     def head_logits(self, h: torch.Tensor, partial: torch.Tensor, l: int) -> torch.Tensor:
         """Depth-l logits ``(..., K)`` from h ``(..., w)`` and the partial sum ``(..., w)``."""
@@ -169,7 +176,7 @@ class Prior(nn.Module):
 
     def forward(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks."""
-        h = self.trunk_states(codes[:, :-1], pad[:, :-1], obs)  # (B, T, w)
+        h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs)  # (B, T, w)
         e = self.code_emb(codes)  # (B, T, D, w)
         partial = torch.cat([torch.zeros_like(e[:, :, :1]), e[:, :, :-1].cumsum(2)], 2)
         D = self.cfg.depth
@@ -179,29 +186,31 @@ class Prior(nn.Module):
 
     # -- the planner's queries: one trunk call for all rows ---------------------------------
 
-    def _state(self, obs, ctx, pad, cur):
-        """h at the position to sample: the current one (``cur`` None) or the next one."""
-        if cur is not None:
-            ctx = torch.cat([ctx, cur.unsqueeze(1)], 1)
-            pad = torch.cat([pad, torch.zeros_like(pad[:, :1])], 1)
-        return self.trunk_states(ctx, pad, obs)[:, -1]  # (N, w)
+    def context_state(self, obs, ctx, pad):
+        """Trunk over a context: obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad
+        ``(N, c)`` -> h ``(N, w)`` predicting the current stack (position c), and the cache."""
+        h, cache = self.trunk_states(ctx, pad, obs)
+        return h[:, -1], cache
 
-    @torch.no_grad()
-    def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int = 1, temperature=1.0,
-               top=0.25, generator=None, cur=None, u=None):  # fmt: skip
-        """Alg. ``SampleStack`` for many rows at once.
+    def next_state(self, cache, cur, obs):
+        """h ``(N, w)`` predicting the next stack (position c+1) given the current stack
+        ``cur`` ``(N, D)``, from a context cache whose rows match ``cur``."""
+        c = self.cfg.context_len
+        pad = torch.zeros(cur.shape[0], 1, dtype=torch.bool, device=cur.device)
+        h, _ = self.trunk_states(cur.unsqueeze(1), pad, obs, cache, start=c, first=False)
+        return h[:, -1]
 
-        obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad ``(N, c)``; ``cur`` ``(N, D)``
-        samples the *next* stack given the current one (the outcome). ``n_coarse`` depth-1
-        draws per row, each completed ``n_complete`` times to depth D. ``temperature`` and
-        ``top`` are one value or one per depth. ``u`` ``(N, n, D)`` are the uniforms to draw
-        with (from ``generator`` when not given): depth 1 reads ``u[:, ::n_complete, 0]``.
-        -> stacks ``(N, n, D)``, log-probabilities ``(N, n)`` (untempered, all K codes),
-        with ``n = n_coarse * n_complete``.
+    def sample_from(self, h, n_coarse: int, n_complete: int = 1, temperature=1.0, top=0.25,
+                    generator=None, u=None):  # fmt: skip
+        """Alg. ``SampleStack`` from trunk states h ``(N, w)``, depth by depth, all rows at
+        once: ``n_coarse`` depth-1 draws per row, each completed ``n_complete`` times to depth
+        D. ``temperature`` / ``top``: one value or one per depth. ``u`` ``(N, n, D)`` are the
+        uniforms to draw with (from ``generator`` when not given); depth 1 reads
+        ``u[:, ::n_complete, 0]``. -> stacks ``(N, n, D)``, untempered log-probabilities
+        ``(N, n)`` of the whole stack, ``n = n_coarse * n_complete``.
         """
         D = self.cfg.depth
         temps, tops = per_depth(temperature, D), per_depth(top, D)
-        h = self._state(obs, ctx, pad, cur)
         N, n = h.shape[0], n_coarse * n_complete
         if u is None:
             u = torch.rand(N, n, D, generator=generator, device=h.device)
@@ -219,10 +228,10 @@ class Prior(nn.Module):
             partial = partial + self.code_emb(k)
         return torch.stack(codes, -1), logp
 
-    @torch.no_grad()
-    def log_prob(self, obs, ctx, pad, stacks, cur=None) -> torch.Tensor:
-        """Untempered ``log p(stack)`` summed over depths: stacks ``(N, m, D)`` -> ``(N, m)``."""
-        h = self._state(obs, ctx, pad, cur).unsqueeze(1).expand(-1, stacks.shape[1], -1)
+    def log_prob_from(self, h, stacks):
+        """Untempered ``log p(stack)`` summed over depths: h ``(N, w)``, stacks ``(N, m, D)``
+        -> ``(N, m)``."""
+        h = h.unsqueeze(1).expand(-1, stacks.shape[1], -1)
         e = self.code_emb(stacks)
         partial = torch.cat([torch.zeros_like(e[:, :, :1]), e[:, :, :-1].cumsum(2)], 2)
         logp = 0
@@ -230,6 +239,23 @@ class Prior(nn.Module):
             lp = F.log_softmax(self.head_logits(h, partial[:, :, l], l), -1)
             logp = logp + lp.gather(-1, stacks[..., l : l + 1]).squeeze(-1)
         return logp
+
+    def _h(self, obs, ctx, pad, cur):
+        h, cache = self.context_state(obs, ctx, pad)
+        return h if cur is None else self.next_state(cache, cur, obs)
+
+    @torch.no_grad()
+    def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int = 1, temperature=1.0,
+               top=0.25, generator=None, cur=None, u=None):  # fmt: skip
+        """``sample_from`` for contexts ``(N, c, D)``; with ``cur`` ``(N, D)`` the stacks of
+        the next step given the current one (the outcomes)."""
+        h = self._h(obs, ctx, pad, cur)
+        return self.sample_from(h, n_coarse, n_complete, temperature, top, generator, u)
+
+    @torch.no_grad()
+    def log_prob(self, obs, ctx, pad, stacks, cur=None) -> torch.Tensor:
+        """``log_prob_from`` for contexts: stacks ``(N, m, D)`` -> ``(N, m)``."""
+        return self.log_prob_from(self._h(obs, ctx, pad, cur), stacks)
 
     @torch.no_grad()
     def greedy(self, obs, ctx, pad, cur=None) -> torch.Tensor:
@@ -256,37 +282,68 @@ class Prior(nn.Module):
 class LatentModel:
     """The frozen RQ-VAE + prior as the planner's ``mcts.PlannerModel``.
 
-    Rows are decision nodes (obs in env units, context stacks, pads). The decoder is causal,
-    so the current token's G^(L) and macro-action come from (context, current) alone, and the
-    next token's G and observation from (context, current, outcome).
+    ``node`` runs the prior trunk and the decoder over each node's context once; every
+    later query of that node's candidates and outcomes runs only the new positions against
+    those cached keys/values. The decoder is causal, so a candidate's G^(L) and macro-action
+    come from (context, candidate) alone and the next token's G and observation from
+    (context, candidate, outcome). Shapes: P nodes, S candidates, n outcomes.
     """
 
     def __init__(self, rqvae_model, prior_model: Prior):
         check_compatible(prior_model.cfg, rqvae_model.cfg)
         self.rq, self.prior = rqvae_model.eval(), prior_model.eval()
-
-    def sample(self, obs, ctx, pad, n_coarse, n_complete, u, temperature, top, cur=None):
-        return self.prior.sample(obs, ctx, pad, n_coarse, n_complete, temperature, top,
-                                 cur=cur, u=u)  # fmt: skip
-
-    def greedy(self, obs, ctx, pad):
-        return self.prior.greedy(obs, ctx, pad)
-
-    def _decode(self, obs, ctx, pad, *stacks):
-        codes = torch.cat([ctx, *(s.unsqueeze(1) for s in stacks)], 1)
-        pad = torch.cat([pad, torch.zeros(pad.shape[0], len(stacks), dtype=torch.bool,
-                                          device=pad.device)], 1)  # fmt: skip
-        return self.rq.fields(self.rq.decode(codes, pad, obs))
+        self.c = prior_model.cfg.context_len
 
     @torch.no_grad()
-    def current_return(self, obs, ctx, pad, stack):
-        return self._decode(obs, ctx, pad, stack)["GL"][:, -1]
+    def node(self, obs, ctx, pad) -> dict:
+        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``."""
+        h, pcache = self.prior.context_state(obs, ctx, pad)
+        _, dcache = self.rq.decode(ctx, pad, obs)
+        return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 
     @torch.no_grad()
-    def decode_next(self, obs, ctx, pad, stack, outcome):
-        f = self._decode(obs, ctx, pad, stack, outcome)
-        return f["G"][:, -1], f["obs"][:, -1]
+    def sample(self, node, n_coarse, n_complete, u, temperature, top):
+        return self.prior.sample_from(node["h"], n_coarse, n_complete, temperature, top, u=u)
 
     @torch.no_grad()
-    def macro_action(self, obs, ctx, pad, stack):
-        return self._decode(obs, ctx, pad, stack)["actions"][:, -1].clamp(-1.0, 1.0)
+    def greedy(self, node):
+        stacks, _ = self.prior.sample_from(node["h"], 1, 1, temperature=0.0, top=1)
+        return stacks[:, 0]
+
+    def _decode(self, node, stacks):
+        """Decode stacks ``(P, S, s, D)`` placed after each node's context -> fields of the
+        s new positions ``(P, S, s, ...)``."""
+        P, S, s, D = stacks.shape
+        idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
+        pad = torch.zeros(P * S, s, dtype=torch.bool, device=stacks.device)
+        x, _ = self.rq.decode(stacks.reshape(P * S, s, D), pad, node["obs"][idx],
+                              expand_cache(node["dcache"], idx), start=self.c)  # fmt: skip
+        return self.rq.fields(x.reshape(P, S, s, -1))
+
+    @torch.no_grad()
+    def current_return(self, node, stacks):
+        """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``."""
+        return self._decode(node, stacks.unsqueeze(2))["GL"][..., 0]
+
+    @torch.no_grad()
+    def sample_outcomes(self, node, stacks, n, u, temperature, top):
+        """Outcome stacks ``(P, S, n, D)`` for candidates ``(P, S, D)``; u ``(P, S, n, D)``."""
+        P, S, D = stacks.shape
+        idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
+        h = self.prior.next_state(expand_cache(node["pcache"], idx), stacks.reshape(P * S, D),
+                                  node["obs"][idx])  # fmt: skip
+        out, _ = self.prior.sample_from(h, n, 1, temperature, top, u=u.reshape(P * S, n, D))
+        return out.reshape(P, S, n, D)
+
+    @torch.no_grad()
+    def decode_next(self, node, stacks, outcomes):
+        """G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token."""
+        P, S, n, D = outcomes.shape
+        pairs = torch.stack([stacks.unsqueeze(2).expand(-1, -1, n, -1), outcomes], 3)
+        f = self._decode(node, pairs.reshape(P, S * n, 2, D))
+        return f["G"][..., 1].reshape(P, S, n), f["obs"][..., 1, :].reshape(P, S, n, -1)
+
+    @torch.no_grad()
+    def macro_action(self, node, stack):
+        """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``, clipped to [-1, 1]."""
+        return self._decode(node, stack[:, None, None])["actions"][:, 0, 0].clamp(-1.0, 1.0)

@@ -57,7 +57,7 @@ class RQVAEConfig:
     """D: residual depth (paper: 1 MuJoCo, 2-3 Adroit)."""
     ema_decay: float = 0.99
     laplace_eps: float = 1e-5
-    dead_threshold: float = 0.03
+    dead_threshold: float = 1.0
     """A code whose EMA assignment count falls below this is restarted."""
     beta_ps: float = 1.0
     alpha_tail: float = 1.0
@@ -199,18 +199,68 @@ def code_usage(codes: torch.Tensor, valid: torch.Tensor, K: int) -> dict:
 # --------------------------------------------------------------------------- model
 
 
-def causal_transformer(width: int, n_layer: int, n_head: int, dropout: float) -> nn.Module:
-    """Pre-LayerNorm causal Transformer (used with ``is_causal=True`` masks)."""
-    layer = nn.TransformerEncoderLayer(
-        width, n_head, 4 * width, dropout, activation="gelu", batch_first=True, norm_first=True
-    )
-    return nn.TransformerEncoder(layer, n_layer, enable_nested_tensor=False)
+class Block(nn.Module):
+    """A nanoGPT Transformer block. With ``past`` (the keys/values of a prefix, from an
+    earlier call) the new positions attend causally to prefix + themselves: the planner
+    runs the shared context of a node once and only the new positions of each candidate."""
+
+    def __init__(self, width: int, n_head: int, dropout: float):
+        super().__init__()
+        self.n_head, self.dropout = n_head, dropout
+        self.ln1, self.ln2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.mlp = nn.Sequential(
+            nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width)
+        )
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x, past=None):
+        B, T, C = x.shape
+        q, k, v = self.qkv(self.ln1(x)).split(C, -1)
+        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        P = k.shape[2] - T  # prefix length
+        mask = None
+        if P > 0:  # query i sits at absolute position P + i
+            mask = (
+                torch.arange(P + T, device=x.device)
+                <= P + torch.arange(T, device=x.device)[:, None]
+            )
+        y = F.scaled_dot_product_attention(
+            q,
+            k,
+            v,
+            attn_mask=mask,
+            is_causal=P == 0,
+            dropout_p=self.dropout if self.training else 0.0,
+        )  # (B, nh, T, hs)
+        x = x + self.drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
+        x = x + self.drop(self.mlp(self.ln2(x)))
+        return x, (k, v)
 
 
-def run_causal(net: nn.Module, h: torch.Tensor) -> torch.Tensor:
-    """Causal self-attention over the token axis of ``h`` ``(B, T, w)``."""
-    mask = nn.Transformer.generate_square_subsequent_mask(h.shape[1], device=h.device)
-    return net(h, mask=mask, is_causal=True)
+class CausalTransformer(nn.Module):
+    """Blocks + final LayerNorm. ``forward(x, past) -> (h, present)``; ``present`` is the
+    per-layer keys/values of everything seen, to pass as ``past`` for later positions."""
+
+    def __init__(self, width: int, n_layer: int, n_head: int, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(Block(width, n_head, dropout) for _ in range(n_layer))
+        self.ln_f = nn.LayerNorm(width)
+
+    def forward(self, x, past=None):
+        present = []
+        for i, block in enumerate(self.blocks):
+            x, kv = block(x, None if past is None else past[i])
+            present.append(kv)
+        return self.ln_f(x), present
+
+
+def expand_cache(past, index: torch.Tensor):
+    """Select / repeat the rows of a key-value cache: ``index`` ``(N',)`` into its N rows."""
+    return [(k[index], v[index]) for k, v in past]
 
 
 class RQVAE(nn.Module):
@@ -222,14 +272,14 @@ class RQVAE(nn.Module):
         w, Fd = cfg.width, cfg.feat_dim
         self.enc_in = nn.Linear(Fd, w)
         self.enc_pos = nn.Parameter(torch.zeros(cfg.seq_len, w))
-        self.encoder = causal_transformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
-        self.enc_out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, cfg.code_dim))
+        self.encoder = CausalTransformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.enc_out = nn.Linear(w, cfg.code_dim)
         self.pad = nn.Parameter(torch.zeros(w))  # left pads (before the episode start)
         self.dec_in = nn.Linear(cfg.code_dim, w)
         self.obs_adapter = nn.Linear(cfg.obs_dim, w)
         self.dec_pos = nn.Parameter(torch.zeros(cfg.seq_len, w))
-        self.decoder = causal_transformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
-        self.dec_out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, Fd))
+        self.decoder = CausalTransformer(w, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.dec_out = nn.Linear(w, Fd)
         nn.init.normal_(self.enc_pos, std=0.02)
         nn.init.normal_(self.dec_pos, std=0.02)
         nn.init.normal_(self.pad, std=0.02)
@@ -249,15 +299,17 @@ class RQVAE(nn.Module):
         """Normalized tokens ``(B, T, F)`` (unmasked), pad ``(B, T)`` -> z ``(B, T, d)``."""
         h = self.enc_in(mask_returns(tokens, self.cfg.context_len))
         h = torch.where(pad.unsqueeze(-1), self.pad, h) + self.enc_pos[: h.shape[1]]
-        return self.enc_out(run_causal(self.encoder, h))
+        return self.enc_out(self.encoder(h)[0])
 
-    def decode_z(self, z_hat: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Quantized ``(B, T', d)`` (T' <= T: a causal prefix), pad ``(B, T')``, normalized
-        current observation ``(B, obs_dim)`` -> reconstructed normalized tokens ``(B, T', F)``."""
+    def decode_z(self, z_hat, pad, obs, past=None, start: int = 0):
+        """Quantized ``(B, T', d)`` at chunk positions ``start .. start+T'-1``, pad ``(B, T')``,
+        normalized current observation ``(B, obs_dim)``, and the cache ``past`` of positions
+        ``0 .. start-1`` -> reconstructed normalized tokens ``(B, T', F)``, cache."""
         h = self.dec_in(z_hat)
         h = torch.where(pad.unsqueeze(-1), self.pad, h)
-        h = h + self.dec_pos[: h.shape[1]] + self.obs_adapter(obs).unsqueeze(1)
-        return self.dec_out(run_causal(self.decoder, h))
+        h = h + self.dec_pos[start : start + h.shape[1]] + self.obs_adapter(obs).unsqueeze(1)
+        h, present = self.decoder(h, past)
+        return self.dec_out(h), present
 
     def current_obs(self, tokens: torch.Tensor) -> torch.Tensor:
         """o_{t_b}: the current token's (position c) observation, normalized ``(B, obs_dim)``."""
@@ -281,7 +333,7 @@ class RQVAE(nn.Module):
                     residuals[:, real].reshape(-1, cfg.code_dim), cfg.dead_threshold, generator,
                 )  # fmt: skip
         z_q = straight_through(z, partial[-1])
-        x_hat = self.decode_z(z_q, pad, self.current_obs(tokens))
+        x_hat, _ = self.decode_z(z_q, pad, self.current_obs(tokens))
         loss, logs = rqvae_loss(x_hat, tokens, valid, z, partial,
                                 cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps)  # fmt: skip
         logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.obs_dim))
@@ -314,13 +366,14 @@ class RQVAE(nn.Module):
         return self.codebook[codes].sum(-2)
 
     @torch.no_grad()
-    def decode(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Code stacks ``(N, T', D)``, pad ``(N, T')``, current observation in env units
-        ``(N, obs_dim)`` -> tokens in env units ``(N, T', F)``."""
+    def decode(self, codes, pad, obs, past=None, start: int = 0):
+        """Code stacks ``(N, T', D)`` at positions ``start ..``, pad ``(N, T')``, current
+        observation in env units ``(N, obs_dim)``, optional cache of the positions before
+        -> tokens in env units ``(N, T', F)``, cache (see ``decode_z``)."""
         o = slice(OBS_START, OBS_START + self.cfg.obs_dim)
         obs_n = (obs - self.norm_mean[o]) / self.norm_std[o]
-        x = self.decode_z(self.embed(codes), pad, obs_n)
-        return x * self.norm_std + self.norm_mean
+        x, present = self.decode_z(self.embed(codes), pad, obs_n, past, start)
+        return x * self.norm_std + self.norm_mean, present
 
     def fields(self, x: torch.Tensor) -> dict:
         """Split decoded tokens ``(..., F)`` (env units) into G, GL, obs, macro-action."""

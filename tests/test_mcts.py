@@ -11,32 +11,39 @@ class Fake:
     prior log-probability logp[k % len]; outcomes add ``next_scale * value[outcome % len]``.
     Codes are drawn as floor(u * K): with a huge K no two samples ever repeat."""
 
-    def __init__(self, value, logp=None, K=2**30, next_scale=0.0, obs_dim=2):
+    def __init__(self, value, logp=None, K=2**30, next_scale=0.0):
         self.value = torch.as_tensor(value, dtype=torch.float64)
         self.logp = torch.zeros_like(self.value) if logp is None else torch.as_tensor(logp).double()
-        self.K, self.next_scale, self.obs_dim = K, next_scale, obs_dim
+        self.K, self.next_scale = K, next_scale
         self.calls = []
 
     def _v(self, k):
-        return self.value[k % len(self.value)]
+        return self.value[k % len(self.value)].float()
 
-    def sample(self, obs, ctx, pad, n_coarse, n_complete, u, temperature, top, cur=None):
+    def node(self, obs, ctx, pad):
+        return {"obs": obs}
+
+    def sample(self, node, n_coarse, n_complete, u, temperature, top):
         k = (u[..., 0] * self.K).long()
         k = k[:, ::n_complete].repeat_interleave(n_complete, 1).unsqueeze(-1)
-        self.calls.append(("sample", k.clone(), cur))
+        self.calls.append(k.clone())
         return k, self.logp[k[..., 0] % len(self.logp)].float()
 
-    def greedy(self, obs, ctx, pad):
-        return torch.zeros(obs.shape[0], 1, dtype=torch.long)
+    def greedy(self, node):
+        return torch.zeros(node["obs"].shape[0], 1, dtype=torch.long)
 
-    def current_return(self, obs, ctx, pad, stack):
-        return self._v(stack[:, 0]).float()
+    def current_return(self, node, stacks):
+        return self._v(stacks[..., 0])
 
-    def decode_next(self, obs, ctx, pad, stack, outcome):
-        G = self.next_scale * self._v(outcome[:, 0]).float()
-        return G, obs + stack.float()  # the next observation remembers the path
+    def sample_outcomes(self, node, stacks, n, u, temperature, top):
+        return (u * self.K).long()
 
-    def macro_action(self, obs, ctx, pad, stack):
+    def decode_next(self, node, stacks, outcomes):
+        G = self.next_scale * self._v(outcomes[..., 0])
+        obs = node["obs"][:, None, None] + stacks.float().unsqueeze(2)  # remembers the path
+        return G, obs.expand(*outcomes.shape[:3], -1)
+
+    def macro_action(self, node, stack):
         return stack.float().unsqueeze(-1).expand(-1, 3, 2)
 
 
@@ -65,7 +72,7 @@ def test_node_counts_and_keeping():
     for h, n in ((1, 8), (2, 16), (3, 32)):
         assert (tree.valid[:, tree.level == h].sum(1) == n).all()
     # every kept root child scores at least as high as every dropped candidate
-    cand = model.calls[0][1].reshape(3, 16)
+    cand = model.calls[0].reshape(3, 16)
     scores = model._v(cand)
     kept = torch.from_numpy(tree.stack[:, tree.level == 1, 0])
     for r in range(3):

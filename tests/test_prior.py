@@ -197,3 +197,41 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
         prior.check_compatible(tiny(depth=1), rq)
     with pytest.raises(ValueError, match="another config"):
         prior.Prior.from_checkpoint(model.checkpoint(), expect=tiny(width=64))
+
+
+def test_latent_model_cached_queries_match_full_passes():
+    torch.manual_seed(0)
+    rq_cfg = rqvae.RQVAEConfig(
+        obs_dim=2, act_dim=2, macro_len=2, context_len=3, codebook_size=8, depth=2, width=32,
+        code_dim=16, n_layer=2, n_head=2, dropout=0.0,
+    )  # fmt: skip
+    rq = rqvae.RQVAE(rq_cfg).eval()
+    pr = prior.Prior(tiny(n_layer=2)).eval()
+    model = prior.LatentModel(rq, pr)
+    P, S, n = 3, 4, 2
+    obs, ctx = torch.randn(P, 2), torch.randint(8, (P, 3, 2))
+    pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
+    node = model.node(obs, ctx, pad)
+    stacks = torch.randint(8, (P, S, 2))
+    outcomes = torch.randint(8, (P, S, n, 2))
+    GL = model.current_return(node, stacks)
+    G, o = model.decode_next(node, stacks, outcomes)
+    acts = model.macro_action(node, stacks[:, 0])
+    nopad = torch.zeros(P, 2, dtype=torch.bool)
+    for s in range(S):
+        for j in range(n):
+            codes = torch.cat([ctx, stacks[:, s : s + 1], outcomes[:, s, j : j + 1]], 1)
+            x, _ = rq.decode(codes, torch.cat([pad, nopad], 1), obs)
+            f = rq.fields(x)
+            torch.testing.assert_close(GL[:, s], f["GL"][:, 3], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(G[:, s, j], f["G"][:, 4], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(o[:, s, j], f["obs"][:, 4], atol=1e-5, rtol=1e-5)
+            if s == 0:
+                torch.testing.assert_close(
+                    acts, f["actions"][:, 3].clamp(-1, 1), atol=1e-5, rtol=1e-5
+                )
+    u = torch.rand(P, S, n, 2, generator=torch.Generator().manual_seed(0))
+    out = model.sample_outcomes(node, stacks, n, u, 1.0, 1.0)
+    for s in range(S):
+        ref, _ = pr.sample(obs, ctx, pad, n, 1, 1.0, 1.0, cur=stacks[:, s], u=u[:, s])
+        assert torch.equal(out[:, s], ref)
