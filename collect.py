@@ -212,8 +212,16 @@ def score_snapshots(cfg: CollectConfig) -> dict:
     paths = sorted(out.glob("snapshot_*.pt"))
     scores = {}
     for p in tqdm(paths, desc="scoring snapshots"):
-        eps = rollout(cfg.env, [load_actor(p)], spec.train_regimes, None, cfg.eval_episodes,
-                      cfg.eval_episodes, cfg.seed + 7, desc=p.stem)  # fmt: skip
+        eps = rollout(
+            cfg.env,
+            [load_actor(p)],
+            spec.train_regimes,
+            None,
+            cfg.eval_episodes,
+            cfg.eval_episodes,
+            cfg.seed + 7,
+            desc=p.stem,
+        )
         per = {r: [] for r in spec.train_regimes}
         for ep in eps:
             per[ep.regime].append(float(envs.normalized_score(cfg.env, ep.rewards.sum())))
@@ -262,8 +270,10 @@ def build_datasets(cfg: CollectConfig) -> dict:
         )
     scores = json.loads((pdir / "snapshots.json").read_text())
     names, medium, expert = pick_snapshots(cfg.env, scores)
-    print(f"{cfg.env}: medium = {medium} ({scores[medium]['mean']:.1f}), "
-          f"expert = {expert} ({scores[expert]['mean']:.1f})")  # fmt: skip
+    print(
+        f"{cfg.env}: medium = {medium} ({scores[medium]['mean']:.1f}), "
+        f"expert = {expert} ({scores[expert]['mean']:.1f})"
+    )
     regimes, n = spec.train_regimes, cfg.num_envs
 
     def episodes_of(snapshot: str, seed: int) -> list[data.Episode]:
@@ -283,16 +293,20 @@ def build_datasets(cfg: CollectConfig) -> dict:
         upto = names[: names.index(medium) + 1]
         actors = [load_actor(pdir / f"{s}.pt") for s in upto]
         steps = cfg.replay_steps_per_snapshot or cfg.snapshot_every
-        parts["medium-replay"] = rollout(cfg.env, actors, regimes, steps, None, min(n, 8),
-                                         cfg.seed + 2, "medium-replay")  # fmt: skip
+        parts["medium-replay"] = rollout(
+            cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay"
+        )
     command = "python " + " ".join(sys.argv)
     report = {}
     for d in wanted:
         eps = parts[d]
         path = data.write_minari(
-            data.local_id(cfg.env, d), eps, cfg.data_dir, algorithm_name="SAC snapshots",
+            data.local_id(cfg.env, d),
+            eps,
+            cfg.data_dir,
+            algorithm_name="SAC snapshots",
             description=f"I-TAP pooled {cfg.env} {d}, regimes {list(regimes)}: {command}",
-        )  # fmt: skip
+        )
         report[d] = dataset_report(cfg.env, eps, command)
         (path / "stats.json").write_text(json.dumps(report[d], indent=1))
         print(f"wrote {path}")
@@ -315,12 +329,16 @@ def dataset_report(name: str, episodes: list[data.Episode], command: str) -> dic
 
 
 def markdown_report(name: str, report: dict) -> str:
-    lines = ["| dataset | regime | episodes | transitions | normalized return |",
-             "|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| dataset | regime | episodes | transitions | normalized return |",
+        "|---|---|---|---|---|",
+    ]
     for d, rep in report.items():
         for r, s in rep["regimes"].items():
-            lines.append(f"| {name}-{d} | {r} | {s['episodes']} | {s['transitions']} | "
-                         f"{s['score_mean']:.1f} ± {s['score_std']:.1f} |")  # fmt: skip
+            lines.append(
+                f"| {name}-{d} | {r} | {s['episodes']} | {s['transitions']} | "
+                f"{s['score_mean']:.1f} ± {s['score_std']:.1f} |"
+            )
     return "\n".join(lines)
 
 

@@ -141,11 +141,14 @@ def split_flat(flat: dict, source: str, dones: np.ndarray) -> list[Episode]:
         trunc[-1] = not term[-1]
         episodes.append(
             Episode(
-                np.asarray(obs[: T + 1], np.float32), np.asarray(flat["actions"][sl], np.float32),
-                np.asarray(flat["rewards"][sl], np.float32).reshape(-1), term, trunc,
+                np.asarray(obs[: T + 1], np.float32),
+                np.asarray(flat["actions"][sl], np.float32),
+                np.asarray(flat["rewards"][sl], np.float32).reshape(-1),
+                term,
+                trunc,
                 float(regimes[start]) if regimes is not None else float("nan"),
             )
-        )  # fmt: skip
+        )
         start = end + 1
     return validate(episodes, source)
 
@@ -217,12 +220,14 @@ def load_minari(dataset_id: str, data_dir: str | Path) -> list[Episode]:
             regime = ep.infos.get("regime") if isinstance(ep.infos, dict) else None
             episodes.append(
                 Episode(
-                    np.asarray(ep.observations, np.float32), np.asarray(ep.actions, np.float32),
+                    np.asarray(ep.observations, np.float32),
+                    np.asarray(ep.actions, np.float32),
                     np.asarray(ep.rewards, np.float32).reshape(-1),
-                    np.asarray(ep.terminations, bool), np.asarray(ep.truncations, bool),
+                    np.asarray(ep.terminations, bool),
+                    np.asarray(ep.truncations, bool),
                     float(regime[0]) if regime is not None else float("nan"),
                 )
-            )  # fmt: skip
+            )
     except (OSError, KeyError) as e:
         raise ValueError(
             f"{root}: cannot read the Minari dataset ({e}); is it truncated?"
@@ -246,19 +251,25 @@ def write_minari(dataset_id: str, episodes: list[Episode], data_dir: str | Path,
     try:
         buffers = [
             EpisodeBuffer(
-                id=i, observations=ep.observations, actions=ep.actions, rewards=ep.rewards,
-                terminations=ep.terminations, truncations=ep.truncations,
+                id=i,
+                observations=ep.observations,
+                actions=ep.actions,
+                rewards=ep.rewards,
+                terminations=ep.terminations,
+                truncations=ep.truncations,
                 infos={"regime": np.full(len(ep) + 1, ep.regime)},
             )
             for i, ep in enumerate(episodes)
-        ]  # fmt: skip
+        ]
         with warnings.catch_warnings():  # Minari nags about author / permalink metadata
             warnings.simplefilter("ignore", UserWarning)
             minari.create_dataset_from_buffers(
-                dataset_id, buffers,
+                dataset_id,
+                buffers,
                 observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
-                action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32), **meta,
-            )  # fmt: skip
+                action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+                **meta,
+            )
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp / dataset_id, final)
@@ -371,14 +382,20 @@ class Normalizer:
         act_rows = np.concatenate(
             [table.act[a0 : a0 + n] for a0, n in zip(table.act0, table.lengths)]
         )
-        mean = np.concatenate([
-            [table.G[row_ok].mean(), table.GL[row_ok].mean()],
-            table.obs[row_ok].mean(0), np.tile(act_rows.mean(0), table.L),
-        ])  # fmt: skip
-        std = np.concatenate([
-            [table.G[row_ok].std(), table.GL[row_ok].std()],
-            table.obs[row_ok].std(0), np.tile(act_rows.std(0), table.L),
-        ])  # fmt: skip
+        mean = np.concatenate(
+            [
+                [table.G[row_ok].mean(), table.GL[row_ok].mean()],
+                table.obs[row_ok].mean(0),
+                np.tile(act_rows.mean(0), table.L),
+            ]
+        )
+        std = np.concatenate(
+            [
+                [table.G[row_ok].std(), table.GL[row_ok].std()],
+                table.obs[row_ok].std(0),
+                np.tile(act_rows.std(0), table.L),
+            ]
+        )
         return cls(mean, np.maximum(std, 1e-3))
 
     def normalize(self, x):
@@ -431,8 +448,14 @@ class ChunkSampler:
     left-padded, the next token past the end is end padding.
     """
 
-    def __init__(self, episodes: list[Episode], L: int, c: int, gamma: float,
-                 normalizer: Normalizer | None = None):  # fmt: skip
+    def __init__(
+        self,
+        episodes: list[Episode],
+        L: int,
+        c: int,
+        gamma: float,
+        normalizer: Normalizer | None = None,
+    ):
         self.table = TokenTable(episodes, L, gamma)
         self.c, self.L = c, L
         self.normalizer = normalizer or Normalizer.fit(self.table)
@@ -452,9 +475,11 @@ class ChunkSampler:
         pad = times < 0
         tokens[pad] = 0.0
         return Chunk(
-            torch.from_numpy(tokens.astype(np.float32)), torch.from_numpy(pad),
-            torch.from_numpy(real), torch.from_numpy(self.table.regime[ep].astype(np.float32)),
-        )  # fmt: skip
+            torch.from_numpy(tokens.astype(np.float32)),
+            torch.from_numpy(pad),
+            torch.from_numpy(real),
+            torch.from_numpy(self.table.regime[ep].astype(np.float32)),
+        )
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Chunk:
         idx = rng.integers(0, len(self), batch_size)

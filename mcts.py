@@ -149,8 +149,9 @@ def uniforms(generators, shape) -> torch.Tensor:
     return torch.stack([torch.rand(shape, generator=g) for g in generators])
 
 
-def expand_level(model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, n_complete,
-                 generators):  # fmt: skip
+def expand_level(
+    model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, n_complete, generators
+):
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``.
@@ -183,8 +184,9 @@ def expand_level(model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, 
     order = torch.sort(ranked, stable=True, dim=1, descending=True).indices[:, :K]  # (P, K)
     n_keep = torch.as_tensor(keep_count(ok.sum(1).cpu().numpy(), cfg.keep_frac), device=dev)
     keep_ok = (torch.arange(K, device=dev) < n_keep.unsqueeze(1)) & ok.gather(1, order)
-    pick = lambda x: x.gather(1, order.view(P, K, *([1] * (x.dim() - 2))).expand(
-        -1, -1, *x.shape[2:]))  # fmt: skip
+    pick = lambda x: x.gather(
+        1, order.view(P, K, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:])
+    )
     kept = pick(stacks)  # (P, K, D)
     host = (
         torch.cat(
@@ -202,16 +204,27 @@ def expand_level(model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, 
         .numpy()
     )  # one device->host copy per level
     # successor nodes (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")
-    child_ctx = torch.cat([ctx.reshape(P, 1, c, D)[:, :, 1:].expand(-1, K, -1, -1),
-                           kept.unsqueeze(2)], 2)  # fmt: skip
-    child_pad = torch.cat([pad.reshape(P, 1, c)[:, :, 1:].expand(-1, K, -1),
-                           torch.zeros(P, K, 1, dtype=torch.bool, device=dev)], 2)  # fmt: skip
+    child_ctx = torch.cat(
+        [ctx.reshape(P, 1, c, D)[:, :, 1:].expand(-1, K, -1, -1), kept.unsqueeze(2)], 2
+    )
+    child_pad = torch.cat(
+        [
+            pad.reshape(P, 1, c)[:, :, 1:].expand(-1, K, -1),
+            torch.zeros(P, K, 1, dtype=torch.bool, device=dev),
+        ],
+        2,
+    )
     return dict(
-        logit=host[..., 0], GL=host[..., 1], score=host[..., 2], valid=host[..., 3] > 0.5,
-        stack=host[..., 4:].astype(np.int64), K=K,
-        obs=pick(child_obs).reshape(R, W * K, -1), ctx=child_ctx.reshape(R, W * K, c, D),
+        logit=host[..., 0],
+        GL=host[..., 1],
+        score=host[..., 2],
+        valid=host[..., 3] > 0.5,
+        stack=host[..., 4:].astype(np.int64),
+        K=K,
+        obs=pick(child_obs).reshape(R, W * K, -1),
+        ctx=child_ctx.reshape(R, W * K, c, D),
         pad=child_pad.reshape(R, W * K, c),
-    )  # fmt: skip
+    )
 
 
 @torch.no_grad()
@@ -245,17 +258,26 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
         parent[offsets[h] : offsets[h + 1]] = offsets[h - 1] + np.arange(widths[h]) // n_slots[h]
     cat = lambda key, fill: np.concatenate(
         [np.full((R, 1) + levels[0][key].shape[2:], fill, levels[0][key].dtype)]
-        + [lv[key] for lv in levels], 1)  # fmt: skip
+        + [lv[key] for lv in levels],
+        1,
+    )
     valid = cat("valid", False)
     logit = cat("logit", 0.0)
     tree = Tree(
-        parent=np.broadcast_to(parent, (R, Nn)).copy(), first_child=first_child, level=level,
-        n_slots=n_slots, valid=valid, stack=cat("stack", 0), logit=logit, GL=cat("GL", 0.0),
+        parent=np.broadcast_to(parent, (R, Nn)).copy(),
+        first_child=first_child,
+        level=level,
+        n_slots=n_slots,
+        valid=valid,
+        stack=cat("stack", 0),
+        logit=logit,
+        GL=cat("GL", 0.0),
         score=cat("score", 0.0),
         prior=sibling_softmax(logit, valid, widths, n_slots, cfg.puct_temperature),
-        Q=cat("score", 0.0).astype(np.float64), N=np.zeros((R, Nn), np.int64),
+        Q=cat("score", 0.0).astype(np.float64),
+        N=np.zeros((R, Nn), np.int64),
         obs=torch.cat([obs.unsqueeze(1)] + [lv["obs"] for lv in levels], 1),
-    )  # fmt: skip
+    )
     return tree
 
 
@@ -264,7 +286,7 @@ def sibling_softmax(logit, valid, widths, n_slots, temperature):
 
     Siblings are contiguous, so level h reshapes to ``(R, widths[h-1], n_slots[h])``."""
     R = logit.shape[0]
-    x = np.where(valid, logit / temperature, -np.inf)
+    x = np.where(valid, logit.astype(np.float64) / temperature, -np.inf)
     out = np.zeros(x.shape, dtype=np.float64)
     start = 1
     for h in range(1, len(widths)):
@@ -338,8 +360,14 @@ def search(tree: Tree, cfg: PlannerConfig, iterations: int | None = None) -> Tre
             if not alive.any():
                 break
             n = tree.N[rows[:, None], kids]
-            u = puct_scores(qn[rows[:, None], kids], n.sum(1), n,
-                            tree.prior[rows[:, None], kids], cfg.c1, cfg.c2)  # fmt: skip
+            u = puct_scores(
+                qn[rows[:, None], kids],
+                n.sum(1),
+                n,
+                tree.prior[rows[:, None], kids],
+                cfg.c1,
+                cfg.c2,
+            )
             node = kids[rows, np.where(ok, u, -np.inf).argmax(1)]
             path[:, h] = np.where(alive, node, -1)
         backup(tree.Q, tree.N, tree.GL, tree.score, path, discount)

@@ -84,7 +84,7 @@ def top_k_temp_cat(
     Draws by inverse CDF from uniforms ``u`` ``(..., n)`` (from ``generator`` when not given),
     so a caller can hand every row its own random stream (the planner does: one generator
     per root, whatever the batch). ``temperature == 0`` is the argmax.
-    """  # fmt: skip
+    """
     K = logits.shape[-1]
     k = min(K, int(top) if top >= 1 else max(1, math.ceil(top * K)))
     if temperature <= 0:
@@ -200,8 +200,16 @@ class Prior(nn.Module):
         h, _ = self.trunk_states(cur.unsqueeze(1), pad, obs, cache, start=c, first=False)
         return h[:, -1]
 
-    def sample_from(self, h, n_coarse: int, n_complete: int = 1, temperature=1.0, top=0.25,
-                    generator=None, u=None):  # fmt: skip
+    def sample_from(
+        self,
+        h,
+        n_coarse: int,
+        n_complete: int = 1,
+        temperature=1.0,
+        top=0.25,
+        generator=None,
+        u=None,
+    ):
         """Alg. ``SampleStack`` from trunk states h ``(N, w)``, depth by depth, all rows at
         once: ``n_coarse`` depth-1 draws per row, each completed ``n_complete`` times to depth
         D. ``temperature`` / ``top``: one value or one per depth. ``u`` ``(N, n, D)`` are the
@@ -245,8 +253,19 @@ class Prior(nn.Module):
         return h if cur is None else self.next_state(cache, cur, obs)
 
     @torch.no_grad()
-    def sample(self, obs, ctx, pad, n_coarse: int, n_complete: int = 1, temperature=1.0,
-               top=0.25, generator=None, cur=None, u=None):  # fmt: skip
+    def sample(
+        self,
+        obs,
+        ctx,
+        pad,
+        n_coarse: int,
+        n_complete: int = 1,
+        temperature=1.0,
+        top=0.25,
+        generator=None,
+        cur=None,
+        u=None,
+    ):
         """``sample_from`` for contexts ``(N, c, D)``; with ``cur`` ``(N, D)`` the stacks of
         the next step given the current one (the outcomes)."""
         h = self._h(obs, ctx, pad, cur)
@@ -316,8 +335,13 @@ class LatentModel:
         P, S, s, D = stacks.shape
         idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
         pad = torch.zeros(P * S, s, dtype=torch.bool, device=stacks.device)
-        x, _ = self.rq.decode(stacks.reshape(P * S, s, D), pad, node["obs"][idx],
-                              expand_cache(node["dcache"], idx), start=self.c)  # fmt: skip
+        x, _ = self.rq.decode(
+            stacks.reshape(P * S, s, D),
+            pad,
+            node["obs"][idx],
+            expand_cache(node["dcache"], idx),
+            start=self.c,
+        )
         return self.rq.fields(x.reshape(P, S, s, -1))
 
     @torch.no_grad()
@@ -330,8 +354,9 @@ class LatentModel:
         """Outcome stacks ``(P, S, n, D)`` for candidates ``(P, S, D)``; u ``(P, S, n, D)``."""
         P, S, D = stacks.shape
         idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
-        h = self.prior.next_state(expand_cache(node["pcache"], idx), stacks.reshape(P * S, D),
-                                  node["obs"][idx])  # fmt: skip
+        h = self.prior.next_state(
+            expand_cache(node["pcache"], idx), stacks.reshape(P * S, D), node["obs"][idx]
+        )
         out, _ = self.prior.sample_from(h, n, 1, temperature, top, u=u.reshape(P * S, n, D))
         return out.reshape(P, S, n, D)
 

@@ -76,7 +76,7 @@ RQVAE_PRESETS = {
     "paper": dict(width=512, code_dim=512, n_layer=4, n_head=4, dropout=0.1, codebook_size=512),
     "paper-adroit": dict(
         width=256, code_dim=512, n_layer=4, n_head=4, dropout=0.1, codebook_size=512, depth=3
-    ),  # fmt: skip
+    ),
     "cpu": dict(width=128, code_dim=128, n_layer=2, n_head=4, dropout=0.1, codebook_size=512),
     "tiny": dict(width=32, code_dim=16, n_layer=1, n_head=2, dropout=0.0, codebook_size=32),
 }
@@ -326,16 +326,29 @@ class RQVAE(nn.Module):
         codes, partial, residuals = residual_quantize(z, self.codebook, cfg.depth)
         if update_codebook:
             with torch.no_grad():
-                ema_update(self.codebook, self.cluster_size, self.embed_sum, residuals,
-                           codes.movedim(-1, 0), real, cfg.ema_decay, cfg.laplace_eps)  # fmt: skip
+                ema_update(
+                    self.codebook,
+                    self.cluster_size,
+                    self.embed_sum,
+                    residuals,
+                    codes.movedim(-1, 0),
+                    real,
+                    cfg.ema_decay,
+                    cfg.laplace_eps,
+                )
                 restarted = restart_dead_codes(
-                    self.codebook, self.cluster_size, self.embed_sum,
-                    residuals[:, real].reshape(-1, cfg.code_dim), cfg.dead_threshold, generator,
-                )  # fmt: skip
+                    self.codebook,
+                    self.cluster_size,
+                    self.embed_sum,
+                    residuals[:, real].reshape(-1, cfg.code_dim),
+                    cfg.dead_threshold,
+                    generator,
+                )
         z_q = straight_through(z, partial[-1])
         x_hat, _ = self.decode_z(z_q, pad, self.current_obs(tokens))
-        loss, logs = rqvae_loss(x_hat, tokens, valid, z, partial,
-                                cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps)  # fmt: skip
+        loss, logs = rqvae_loss(
+            x_hat, tokens, valid, z, partial, cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps
+        )
         logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.obs_dim))
         logs.update(code_usage(codes, real, cfg.codebook_size))
         if update_codebook:

@@ -39,8 +39,11 @@ def run_one(preset: str, batch: int, repeats: int, device: str) -> dict:
         if device == "cuda":
             torch.cuda.synchronize()
         dt = (time.perf_counter() - t0) / repeats
-    peak = (torch.cuda.max_memory_allocated() / 2**20 if device == "cuda"
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # fmt: skip
+    peak = (
+        torch.cuda.max_memory_allocated() / 2**20
+        if device == "cuda"
+        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    )
     return {
         "preset": preset, "device": device, "batch": batch, "threads": torch.get_num_threads(),
         "seconds_per_batch": dt, "chunks_per_second": batch / dt, "peak_mib": peak,
@@ -61,14 +64,29 @@ def main():
         print(json.dumps(run_one(args.presets[0], args.batch, args.repeats, device)))
         return
     for preset in args.presets:
-        out = subprocess.run([sys.executable, __file__, "--one", "--presets", preset,
-                              "--batch", str(args.batch), "--repeats", str(args.repeats)],
-                             capture_output=True, text=True, check=True)  # fmt: skip
+        out = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--one",
+                "--presets",
+                preset,
+                "--batch",
+                str(args.batch),
+                "--repeats",
+                str(args.repeats),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         r = json.loads(out.stdout.strip().splitlines()[-1])
-        print(f"{r['preset']:>6} ({r['params_m']:.2f}M params, {r['device']}, "
-              f"{r['threads']} threads): {r['chunks_per_second']:.0f} chunks/s "
-              f"({1000 * r['seconds_per_batch']:.0f} ms per batch of {r['batch']}), "
-              f"peak {r['peak_mib']:.0f} MiB")  # fmt: skip
+        print(
+            f"{r['preset']:>6} ({r['params_m']:.2f}M params, {r['device']}, "
+            f"{r['threads']} threads): {r['chunks_per_second']:.0f} chunks/s "
+            f"({1000 * r['seconds_per_batch']:.0f} ms per batch of {r['batch']}), "
+            f"peak {r['peak_mib']:.0f} MiB"
+        )
 
 
 if __name__ == "__main__":

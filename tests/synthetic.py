@@ -29,6 +29,6 @@ def linear_episodes(n=40, T=60, obs_dim=4, act_dim=2, seed=0, regimes=(0.0,)):
                 np.zeros(T, bool),
                 trunc,
                 float(regime),
-            )  # fmt: skip
+            )
         )
     return eps

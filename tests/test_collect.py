@@ -9,10 +9,18 @@ import data
 
 def test_collect_end_to_end_tiny(tmp_path):
     cfg = collect.CollectConfig(
-        env="hopper", dataset="all", retrain=True, steps_per_regime=200, snapshot_every=100,
-        episodes_per_regime=2, eval_episodes=2, num_envs=2, replay_steps_per_snapshot=50,
-        policy_dir=str(tmp_path / "pol"), data_dir=str(tmp_path / "data"),
-    )  # fmt: skip
+        env="hopper",
+        dataset="all",
+        retrain=True,
+        steps_per_regime=200,
+        snapshot_every=100,
+        episodes_per_regime=2,
+        eval_episodes=2,
+        num_envs=2,
+        replay_steps_per_snapshot=50,
+        policy_dir=str(tmp_path / "pol"),
+        data_dir=str(tmp_path / "data"),
+    )
     collect.main(cfg)
     scores = json.loads((tmp_path / "pol/hopper/snapshots.json").read_text())
     assert set(scores) == {"snapshot_0000000", "snapshot_0000100", "snapshot_0000200"}

@@ -228,10 +228,20 @@ def test_tree_depth_zero_is_greedy():
 
 def test_real_models_plan_without_shape_errors():
     torch.manual_seed(0)
-    rq_cfg = rqvae.RQVAEConfig(obs_dim=5, act_dim=2, macro_len=3, context_len=4,
-                               **{**rqvae.RQVAE_PRESETS["tiny"], "depth": 2})  # fmt: skip
-    pr_cfg = prior.PriorConfig(obs_dim=5, codebook_size=rq_cfg.codebook_size, depth=2,
-                               context_len=4, **prior.PRIOR_PRESETS["tiny"])  # fmt: skip
+    rq_cfg = rqvae.RQVAEConfig(
+        obs_dim=5,
+        act_dim=2,
+        macro_len=3,
+        context_len=4,
+        **{**rqvae.RQVAE_PRESETS["tiny"], "depth": 2},
+    )
+    pr_cfg = prior.PriorConfig(
+        obs_dim=5,
+        codebook_size=rq_cfg.codebook_size,
+        depth=2,
+        context_len=4,
+        **prior.PRIOR_PRESETS["tiny"],
+    )
     model = prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
     R = 3
     obs = torch.randn(R, 5)

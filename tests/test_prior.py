@@ -202,9 +202,18 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
 def test_latent_model_cached_queries_match_full_passes():
     torch.manual_seed(0)
     rq_cfg = rqvae.RQVAEConfig(
-        obs_dim=2, act_dim=2, macro_len=2, context_len=3, codebook_size=8, depth=2, width=32,
-        code_dim=16, n_layer=2, n_head=2, dropout=0.0,
-    )  # fmt: skip
+        obs_dim=2,
+        act_dim=2,
+        macro_len=2,
+        context_len=3,
+        codebook_size=8,
+        depth=2,
+        width=32,
+        code_dim=16,
+        n_layer=2,
+        n_head=2,
+        dropout=0.0,
+    )
     rq = rqvae.RQVAE(rq_cfg).eval()
     pr = prior.Prior(tiny(n_layer=2)).eval()
     model = prior.LatentModel(rq, pr)

@@ -80,8 +80,9 @@ def test_ema_moves_used_codes_to_their_means_and_restarts_dead_codes():
     torch.testing.assert_close(codebook[0], torch.tensor([1.1, 0.9]), atol=1e-2, rtol=0)
     torch.testing.assert_close(codebook[1], torch.tensor([9.0, 9.0]), atol=1e-2, rtol=0)
     assert cluster[2] < 0.03 and cluster[3] < 0.03
-    n = rqvae.restart_dead_codes(codebook, cluster, embed_sum, residuals[0], 0.03,
-                                 torch.Generator().manual_seed(0))  # fmt: skip
+    n = rqvae.restart_dead_codes(
+        codebook, cluster, embed_sum, residuals[0], 0.03, torch.Generator().manual_seed(0)
+    )
     assert n == 2
     for k in (2, 3):
         assert not torch.equal(codebook[k], before[k])
