@@ -221,7 +221,9 @@ class Logger:
         for k, v in logs.items():
             if isinstance(v, torch.Tensor) and v.numel() != 1:
                 continue
-            self.tb.add_scalar(f"{prefix}/{k}", float(v), step)
+            self.tb.add_scalar(
+                f"{prefix}/{k}", float(v.detach() if torch.is_tensor(v) else v), step
+            )
 
 
 # --------------------------------------------------------------------------- stages

@@ -1,0 +1,137 @@
+"""Decision latency of the planner (Sec. 4.3, "Decision Time vs Context Length").
+
+    python bench/latency.py [--repeats 5] [--out bench/results]
+
+Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper's search
+(N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
+C in {1, 3, 6, 12} and tree depth H in {1, 2, 3} for 16 and 32 root candidates, and decisions
+per second with R = 1 and R = 20 roots planned in one batched call, with the split between
+tree construction (model calls) and search (numpy). Writes latency.json and latency.png.
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import mcts  # noqa: E402
+import prior  # noqa: E402
+import rqvae  # noqa: E402
+
+
+def models(context_len: int):
+    torch.manual_seed(0)
+    rq_cfg = rqvae.RQVAEConfig(
+        obs_dim=11, act_dim=3, context_len=context_len, **rqvae.RQVAE_PRESETS["cpu"]
+    )
+    pr_cfg = prior.PriorConfig(
+        obs_dim=11,
+        codebook_size=rq_cfg.codebook_size,
+        depth=1,
+        context_len=context_len,
+        **prior.PRIOR_PRESETS["cpu"],
+    )
+    return prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
+
+
+def time_decision(model, cfg, R, c, repeats):
+    """-> (seconds per decision call, seconds in build_tree, seconds in search)."""
+    obs = torch.randn(R, 11)
+    ctx = torch.randint(512, (R, c, 1))
+    pad = torch.zeros(R, c, dtype=torch.bool)
+    gens = [torch.Generator().manual_seed(i) for i in range(R)]
+    mcts.plan(model, obs, ctx, pad, cfg, gens)  # warm-up
+    build = search = 0.0
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        t1 = time.perf_counter()
+        tree = mcts.build_tree(model, obs, ctx, pad, cfg, gens)
+        t2 = time.perf_counter()
+        mcts.search(tree, cfg)
+        t3 = time.perf_counter()
+        model.macro_action(model.node(obs, ctx, pad), torch.zeros(R, 1, dtype=torch.long))
+        build += t2 - t1
+        search += t3 - t2
+    total = (time.perf_counter() - t0) / repeats
+    return total, build / repeats, search / repeats
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--out", default="bench/results")
+    args = p.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
+    rows = []
+    for M in (16, 32):
+        for C in (1, 3, 6, 12):
+            model = models(C)
+            for H in (1, 2, 3):
+                cfg = mcts.PlannerConfig(**{**base.__dict__, "n_coarse": M, "tree_depth": H})
+                t, b, s = time_decision(model, cfg, 1, C, args.repeats)
+                rows.append(
+                    dict(candidates=M, context=C, depth=H, R=1, seconds=t, build=b, search=s)
+                )
+                print(
+                    f"M={M:2d} C={C:2d} H={H}: {t * 1000:6.1f} ms per decision "
+                    f"(tree {b * 1000:.1f} ms, search {s * 1000:.1f} ms)"
+                )
+    model = models(6)
+    cfg = mcts.PlannerConfig(**base.__dict__)
+    throughput = {}
+    for R in (1, 20):
+        t, b, s = time_decision(model, cfg, R, 6, args.repeats)
+        throughput[R] = dict(seconds_per_call=t, decisions_per_second=R / t, build=b, search=s)
+        print(
+            f"R={R:2d}: {t * 1000:.1f} ms per call, {R / t:.1f} decisions/s "
+            f"(tree {b * 1000:.1f} ms, search {s * 1000:.1f} ms)"
+        )
+    result = {
+        "threads": torch.get_num_threads(),
+        "preset": "cpu",
+        "rows": rows,
+        "throughput": throughput,
+        "speedup_R20_vs_R1": throughput[20]["decisions_per_second"]
+        / throughput[1]["decisions_per_second"],
+    }
+    (out / "latency.json").write_text(json.dumps(result, indent=1))
+    plot(rows, out / "latency.png")
+    print(
+        f"R=20 gives {result['speedup_R20_vs_R1']:.1f}x the decisions/s of R=1; "
+        f"wrote {out}/latency.json and latency.png"
+    )
+
+
+def plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2), sharey=True)
+    for ax, M in zip(axes, (16, 32)):
+        for H in (1, 2, 3):
+            pts = [
+                (r["context"], r["seconds"])
+                for r in rows
+                if r["candidates"] == M and r["depth"] == H
+            ]
+            ax.plot(*np.array(pts).T, marker="o", label=f"horizon {3 * H}")
+        ax.set_title(f"{M} action candidates")
+        ax.set_xlabel("context length C")
+    axes[0].set_ylabel("seconds per decision (R = 1)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The whole pipeline on a tiny setting, resume, and bad input (clear error, non-zero exit)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import collect
+import data
+import evaluate
+import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    torch.manual_seed(0)
+    actor = collect.Actor(11, 3, hidden=16)
+    eps = collect.rollout("hopper", [actor], [0.0, 5.0], None, 3, 3, seed=0)
+    data.write_minari(data.local_id("hopper", "medium"), eps, d)
+    return d
+
+
+def tiny_args(tiny_data, runs, *extra):
+    return ["--env", "hopper", "--preset", "tiny", "--data-dir", str(tiny_data),
+            "--run-dir", str(runs), *extra]  # fmt: skip
+
+
+def test_pipeline_trains_plans_and_reports(tiny_data, tmp_path):
+    runs = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--eval.regimes", "0", "7.5")))
+    run = runs[0]
+    for f in ("config.json", "rqvae.pt", "prior.pt", "eval/results.json", "eval/results.md",
+              "eval/results.png"):  # fmt: skip
+        assert (run / f).is_file(), f
+    res = json.loads((run / "eval/results.json").read_text())
+    assert set(res["settings"]["default"]["per_regime"]) == {"0.0", "7.5"}
+    ck = torch.load(run / "prior.pt", weights_only=True)
+    assert ck["done"] and ck["rqvae_file"].endswith("rqvae.pt") and "versions" in ck
+    assert list(run.glob("events.out.tfevents*"))  # TensorBoard logs
+
+
+def test_seeded_runs_are_reproducible(tiny_data, tmp_path):
+    a = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--skip-eval")))[0]
+    b = train.main(train.parse(tiny_args(tiny_data, tmp_path / "b", "--skip-eval")))[0]
+    for f in ("rqvae.pt", "prior.pt"):
+        sa = torch.load(a / f, weights_only=True)["model"]["model"]
+        sb = torch.load(b / f, weights_only=True)["model"]["model"]
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), (f, k)
+
+
+def test_resume_continues_a_killed_run(tiny_data, tmp_path, monkeypatch):
+    full = train.main(train.parse(tiny_args(tiny_data, tmp_path / "full", "--skip-eval")))[0]
+    calls = {"n": 0}
+    real_nll = train.prior.prior_nll
+
+    def dies_at_step_20(*a, **k):  # the prior stage is killed after its step-15 checkpoint
+        calls["n"] += 1
+        if calls["n"] > 21:  # 20 training steps + 1 validation
+            raise KeyboardInterrupt
+        return real_nll(*a, **k)
+
+    monkeypatch.setattr(train.prior, "prior_nll", dies_at_step_20)
+    with pytest.raises(KeyboardInterrupt):
+        train.main(train.parse(tiny_args(tiny_data, tmp_path / "cut", "--skip-eval")))
+    monkeypatch.setattr(train.prior, "prior_nll", real_nll)
+    cut = next((tmp_path / "cut").iterdir())
+    ck = torch.load(cut / "prior.pt", weights_only=True)
+    assert not ck["done"] and ck["step"] == 15
+    train.main(train.parse(["--resume", str(cut), "--skip-eval"]))
+    ck = torch.load(cut / "prior.pt", weights_only=True)
+    assert ck["done"] and ck["step"] == 30
+    ref = torch.load(full / "prior.pt", weights_only=True)["model"]["model"]
+    for k, v in ck["model"]["model"].items():  # the same weights as the uninterrupted run
+        torch.testing.assert_close(v, ref[k])
+    with pytest.raises(ValueError, match="other rqvae"):
+        train.parse(["--resume", str(cut), "--rqvae.depth", "2"])
+
+
+def cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True)
+
+
+def test_bad_input_is_one_clear_error(tiny_data, tmp_path):
+    r = cli("train.py", "--env", "cheetah")
+    assert r.returncode != 0 and "unknown env 'cheetah'" in r.stderr
+    r = cli("train.py", "--env", "hopper", "--dataset", str(tmp_path / "nope.hdf5"))
+    assert r.returncode != 0 and "does not exist" in r.stderr
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(b"not an hdf5 file at all")
+    r = cli("train.py", "--env", "hopper", "--dataset", str(bad), "--run-dir", str(tmp_path))
+    assert r.returncode != 0 and "not a readable HDF5 file" in r.stderr
+    assert not list(tmp_path.glob("hopper__*"))  # no run directory was started
+    r = cli("train.py", "--env", "walker2d", "--preset", "tiny", "--data-dir", str(tiny_data),
+            "--dataset", "itap/hopper/medium-v0", "--run-dir", str(tmp_path))  # fmt: skip
+    assert r.returncode != 0 and "size 11" in r.stderr and "walker2d" in r.stderr
+    r = cli("evaluate.py", "--checkpoint", str(tmp_path / "missing"))
+    assert r.returncode != 0 and "missing" in r.stderr
+    r = cli("train.py", "--preset", "huge")
+    assert r.returncode != 0 and "unknown preset 'huge'" in r.stderr
+
+
+def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
+    with pytest.raises(ValueError, match="unknown planner setting 'depth'"):
+        evaluate.evaluate(run, evaluate.EvalSettings(episodes=1, max_steps=6),
+                          compare=("depth=0",))  # fmt: skip
+    res = evaluate.evaluate(run, evaluate.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",)),
+                            compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
+    assert "tree_depth=0 - tree_depth=2" in res["paired"]
