@@ -108,6 +108,9 @@ def train_policies(cfg: CollectConfig) -> None:
     out = Path(cfg.policy_dir) / cfg.env
     out.mkdir(parents=True, exist_ok=True)
     regimes = spec.train_regimes
+    # NOTE(deviation): 1R2R trained one SAC policy per regime; one policy trained on all
+    # regimes at once costs a third of the compute on 2 CPU cores (the data is still pooled
+    # per regime, and every regime gets the same number of steps).
     venv = DummyVecEnv(
         [
             lambda r=r, i=i: envs.make_env(cfg.env, r, seed=cfg.seed + i)

@@ -166,6 +166,9 @@ class Prior(nn.Module):
             e = torch.cat([self.start.expand(B, 1, -1), e], 1)
         p0 = 0 if first else start + 1
         obs_n = (obs - self.obs_mean) / self.obs_std
+        # NOTE(deviation): Sec. 3.2 writes o_t per position; the planner only ever knows the
+        # decision node's observation, so every position of a sequence gets that one
+        # observation, in training (the current token's) and in the tree (DESIGN.md).
         x = e + self.pos[p0 : p0 + e.shape[1]] + self.obs_emb(obs_n).unsqueeze(1)
         return self.trunk(x, past)
 

@@ -174,6 +174,9 @@ def ema_update(codebook, cluster_size, embed_sum, residuals, codes, valid, decay
 def restart_dead_codes(codebook, cluster_size, embed_sum, residuals, threshold, generator=None):
     """Codes used less than ``threshold`` (EMA count) jump to random current residuals
     ``(N, d)``. Returns how many were restarted."""
+    # NOTE(deviation): the paper (and the L-MAP code) never restart dead codes; with one
+    # codebook shared across depths, the deeper (smaller) residuals otherwise collapse onto
+    # a handful of codes (vector-quantize-pytorch's threshold_ema_dead_code does the same).
     dead = torch.nonzero(cluster_size < threshold).squeeze(-1)
     if len(dead) == 0 or len(residuals) == 0:
         return 0

@@ -206,6 +206,8 @@ def load_episodes(cfg: TrainConfig) -> list[data.Episode]:
             f"{cfg.env} has {spec.act_dim}; pass the --env it was made for"
         )
     if cfg.pomdp:
+        # NOTE(deviation): the paper masks "at evaluation time"; we mask the training data
+        # the same way, so the model never sees channels the agent will not have.
         for ep in episodes:
             ep.observations = envs.mask_observations(cfg.env, ep.observations)
     return episodes
