@@ -49,7 +49,7 @@ class CollectConfig:
     """medium | medium-replay | medium-expert | all."""
     retrain: bool = False
     """Train new behavior policies with SAC (slow) instead of using the committed ones."""
-    steps_per_regime: int = 150_000
+    steps_per_regime: int = 120_000
     """SAC environment steps per training regime (--retrain)."""
     snapshot_every: int = 10_000
     """Keep an actor snapshot every this many steps per regime (--retrain)."""

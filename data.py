@@ -245,7 +245,7 @@ def write_minari(dataset_id: str, episodes: list[Episode], data_dir: str | Path,
     obs_dim, act_dim = episodes[0].observations.shape[-1], episodes[0].actions.shape[-1]
     final = minari_path(dataset_id, data_dir)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent)).resolve()
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(tmp)
     try:
