@@ -194,3 +194,11 @@ def test_split_is_by_episode_and_seeded():
     assert len(tr) == 18 and len(va) == 2
     tr2, va2 = data.split_episodes(eps, 0.1, seed=0)
     assert [id(e) for e in va] == [id(e) for e in va2]
+
+
+def test_minari_write_under_a_relative_data_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    eps = make_episodes(n=2)
+    data.write_minari("itap/toy/medium-v0", eps, "data")
+    assert_same(eps, data.load_dataset("medium", "toy", "data"))
+    assert [p.name for p in (tmp_path / "data/itap/toy").iterdir()] == ["medium-v0"]  # no temp
