@@ -60,6 +60,9 @@ class EvalConfig:
     """Planner settings (defaults: those the run was trained with)."""
     compare: tuple[str, ...] = ()
     """Planner settings to run side by side on the same episodes, e.g. tree_depth=0."""
+    against: str = ""
+    """Another run (e.g. a --context-len 1 model): evaluated on the same episodes, with the
+    paired difference to this one."""
     out: str = ""
     """Where to write results (default: <checkpoint>/eval)."""
 
@@ -229,9 +232,17 @@ def evaluate(
     slots = [r for r in regimes for _ in range(settings.episodes)]
     seeds = [settings.seed * 100_003 + i for i in range(len(slots))]
     labels = list(compare) or ["default"]
-    results = {"env": name, "run": str(run_dir), "regimes": regimes, "slots": slots, "settings": {}}
+    key = {"slots": slots, "seeds": seeds, "max_steps": settings.max_steps,
+           "replan_every": settings.replan_every}  # fmt: skip
+    results = {"env": name, "run": str(run_dir), "regimes": regimes, "slots": slots,
+               "episodes_key": key, "settings": {}}  # fmt: skip
     for label in labels:
         pcfg = base if label == "default" else apply_overrides(base, label)
+        done = cached_result(run_dir, key, pcfg)
+        if done is not None:
+            print(f"[{label}] reusing the identical evaluation in {done.pop('file')}")
+            results["settings"][label] = done
+            continue
         t0 = time.time()
         ep = run_episodes(
             model,
@@ -264,9 +275,25 @@ def evaluate(
         )
     if len(labels) > 1:
         results["paired"] = paired_differences(name, slots, results, labels)
-    out = Path(out_dir or Path(run_dir) / "eval")
-    write_results(results, out)
+    default_out = Path(run_dir) / "eval"
+    if compare:
+        default_out = default_out / ("compare__" + "__".join(labels).replace("=", "-"))
+    write_results(results, Path(out_dir or default_out))
     return results
+
+
+def cached_result(run_dir, key: dict, planner: mcts.PlannerConfig) -> dict | None:
+    """An earlier evaluation of this run with the same episodes and planner, if any: the
+    agent is deterministic given its seeds, so a rerun would give the same numbers."""
+    want = json.loads(json.dumps(dataclasses.asdict(planner)))
+    for f in sorted((Path(run_dir) / "eval").rglob("results.json")):
+        old = json.loads(f.read_text())
+        if old.get("episodes_key") != json.loads(json.dumps(key)):
+            continue
+        for res in old["settings"].values():
+            if res.get("planner") == want:
+                return {**res, "file": str(f)}
+    return None
 
 
 def paired_differences(name, slots, results, labels) -> dict:
@@ -350,6 +377,10 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def saved_eval(cfg: dict) -> EvalSettings:
+    return EvalSettings(**{**cfg["eval"], "regimes": tuple(cfg["eval"]["regimes"])})
+
+
 def saved_planner(cfg: dict) -> mcts.PlannerConfig:
     p = dict(cfg["planner"])
     p["sample_temperature"], p["sample_top"] = (
@@ -370,14 +401,23 @@ def cli(argv=None) -> EvalConfig:
     if known.checkpoint and (Path(known.checkpoint) / "config.json").is_file():
         saved = json.loads((Path(known.checkpoint) / "config.json").read_text())
         default.planner = saved_planner(saved)
-        default.eval = EvalSettings(**saved["eval"])
+        default.eval = saved_eval(saved)
     return tyro.cli(EvalConfig, default=default, args=argv)
 
 
 def main(cfg: EvalConfig) -> dict:
     if not cfg.checkpoint:
         raise ValueError("pass --checkpoint runs/<run> (a directory written by train.py)")
-    return evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None)
+    res = evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None)
+    if cfg.against:
+        other = evaluate(cfg.against, cfg.eval)  # its own planner, the same episodes
+        a, b = Path(cfg.checkpoint).name, Path(cfg.against).name
+        both = {**res, "settings": {a: res["settings"][next(iter(res["settings"]))],
+                                    b: other["settings"]["default"]}}  # fmt: skip
+        both["paired"] = paired_differences(res["env"], res["slots"], both, [a, b])
+        write_results(both, Path(cfg.checkpoint) / "eval" / f"against__{b}")
+        res = both
+    return res
 
 
 if __name__ == "__main__":

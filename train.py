@@ -451,7 +451,7 @@ def from_dict(d: dict) -> TrainConfig:
     }
     kw = {k: (sub[k](**v) if k in sub else v) for k, v in d.items()}
     kw["planner"] = evaluate.saved_planner(d)
-    kw["eval"] = evaluate.EvalSettings(**{**d["eval"], "regimes": tuple(d["eval"]["regimes"])})
+    kw["eval"] = evaluate.saved_eval(d)
     return TrainConfig(**kw)
 
 

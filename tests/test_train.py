@@ -113,3 +113,18 @@ def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
     res = evaluate.evaluate(run, evaluate.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",)),
                             compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
     assert "tree_depth=0 - tree_depth=2" in res["paired"]
+
+
+def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
+    a = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--eval.regimes", "5")))[0]
+    b = train.main(train.parse(tiny_args(tiny_data, tmp_path / "b", "--skip-eval",
+                                         "--context-len", "1")))[0]  # fmt: skip
+    capsys.readouterr()
+    cfg = evaluate.cli(["--checkpoint", str(a), "--compare", "tree_depth=2", "tree_depth=0",
+                        "--against", str(b)])  # fmt: skip
+    assert cfg.eval.regimes == ("5",)  # the run's own evaluation settings are the defaults
+    res = evaluate.main(cfg)
+    assert "reusing the identical evaluation" in capsys.readouterr().out  # tree_depth=2
+    assert (a / "eval/compare__tree_depth-2__tree_depth-0/results.json").is_file()
+    assert f"{b.name} - {a.name}" in res["paired"]
+    assert (a / f"eval/against__{b.name}/results.md").is_file()
