@@ -65,7 +65,10 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--out", default="bench/results")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
