@@ -65,6 +65,8 @@ class EvalConfig:
     paired difference to this one."""
     out: str = ""
     """Where to write results (default: <checkpoint>/eval)."""
+    threads: int = 0
+    """torch CPU threads (0 = torch's default; 1 when another job shares the cores)."""
 
 
 def default_regimes(name: str, settings: EvalSettings) -> list[float]:
@@ -408,6 +410,8 @@ def cli(argv=None) -> EvalConfig:
 def main(cfg: EvalConfig) -> dict:
     if not cfg.checkpoint:
         raise ValueError("pass --checkpoint runs/<run> (a directory written by train.py)")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     res = evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None)
     if cfg.against:
         other = evaluate(cfg.against, cfg.eval)  # its own planner, the same episodes
