@@ -182,7 +182,7 @@ def expand_level(
     K = int(keep_count(S, cfg.keep_frac))
     ranked = torch.where(ok, score, torch.full_like(score, -torch.inf))
     order = torch.sort(ranked, stable=True, dim=1, descending=True).indices[:, :K]  # (P, K)
-    n_keep = torch.as_tensor(keep_count(ok.sum(1).cpu().numpy(), cfg.keep_frac), device=dev)
+    n_keep = (cfg.keep_frac * ok.sum(1) - 1e-9).ceil().clamp(min=1)  # keep_count, on device
     keep_ok = (torch.arange(K, device=dev) < n_keep.unsqueeze(1)) & ok.gather(1, order)
     pick = lambda x: x.gather(
         1, order.view(P, K, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:])
