@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -128,3 +129,34 @@ def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
     assert (a / "eval/compare__tree_depth-2__tree_depth-0/results.json").is_file()
     assert f"{b.name} - {a.name}" in res["paired"]
     assert (a / f"eval/against__{b.name}/results.md").is_file()
+
+
+def test_adroit_pomdp_from_a_d4rl_file(tmp_path):
+    """Adroit: a user-supplied D4RL-layout file (here a small synthetic one), --pomdp."""
+    import h5py
+
+    torch.manual_seed(0)
+    eps = collect.rollout("pen", [collect.Actor(45, 24, hidden=8)], [0.0], None, 2, 2, seed=0)
+    path = tmp_path / "pen-expert.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.concatenate([e.observations[:-1] for e in eps])
+        f["next_observations"] = np.concatenate([e.observations[1:] for e in eps])
+        f["actions"] = np.concatenate([e.actions for e in eps])
+        f["rewards"] = np.concatenate([e.rewards for e in eps])
+        f["terminals"] = np.concatenate([e.terminations for e in eps])
+        f["timeouts"] = np.concatenate([e.truncations for e in eps])
+    cfg = train.parse(["--env", "pen", "--preset", "tiny", "--pomdp", "--dataset", str(path),
+                       "--run-dir", str(tmp_path / "runs"), "--eval.max-steps", "9"])  # fmt: skip
+    run = train.main(cfg)[0]
+    res = json.loads((run / "eval/results.json").read_text())
+    assert list(res["settings"]["default"]["per_regime"]) == ["0.0"]
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["pomdp"] and saved["rqvae"]["obs_dim"] == 45 and saved["rqvae"]["act_dim"] == 24
+
+
+def test_seeds_are_aggregated(tiny_data, tmp_path):
+    runs = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--seeds", "2",
+                                            "--eval.regimes", "0")))  # fmt: skip
+    assert len(runs) == 2 and runs[0] != runs[1]
+    agg = json.loads((tmp_path / "hopper__itap__seeds0-1/results.json").read_text())
+    assert agg["settings"]["default"]["per_regime"]["0.0"]["n"] == 2
