@@ -54,6 +54,10 @@ class PlannerConfig:
     """xi per depth for TopKTempCat (one value = all depths)."""
     sample_top: tuple[float, ...] = (0.25,)
     """rho per depth: codes kept by TopKTempCat, a fraction of K (< 1) or a count."""
+    value_scale: float = 0.0
+    """Smallest Q span of the per-tree min-max normalization, in return units (0 = pure
+    min-max). With a span floor, value differences far below the return scale cannot
+    outvote the prior."""
 
 
 PLANNER_PRESETS = {
@@ -308,11 +312,12 @@ def puct_scores(q, n_parent, n_child, prior, c1: float, c2: float):
     return q + explore * prior
 
 
-def minmax(q, valid):
-    """Per-tree min-max normalization of Q to [0, 1] over the valid edges (0 if all equal)."""
+def minmax(q, valid, floor: float = 0.0):
+    """Per-tree min-max normalization of Q over the valid edges: ``(q - min) / span`` with
+    ``span = max(max - min, floor)``; 0 everywhere if all values are equal and no floor."""
     lo = np.where(valid, q, np.inf).min(1, keepdims=True)
     hi = np.where(valid, q, -np.inf).max(1, keepdims=True)
-    span = hi - lo
+    span = np.maximum(hi - lo, floor)
     return np.where(span > 1e-12, (q - lo) / np.where(span > 1e-12, span, 1.0), 0.0)
 
 
@@ -349,7 +354,7 @@ def search(tree: Tree, cfg: PlannerConfig, iterations: int | None = None) -> Tre
     for _ in range(iterations):
         # NOTE(deviation): the paper does not say how Q enters P-UCT; c1 = 1.25, c2 = 19652
         # assume values in [0, 1], so Q is min-max normalized per tree (MuZero practice).
-        qn = minmax(tree.Q, tree.valid)
+        qn = minmax(tree.Q, tree.valid, cfg.value_scale)
         node = np.zeros(R, dtype=np.int64)
         alive = np.ones(R, dtype=bool)
         path = np.full((R, H), -1, dtype=np.int64)

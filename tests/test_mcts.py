@@ -254,3 +254,10 @@ def test_real_models_plan_without_shape_errors():
     assert out.visits.sum(1).tolist() == [c.iterations] * R
     greedy = mcts.plan(model, obs, ctx, pad, mcts.PlannerConfig(tree_depth=0), gens(range(R)))
     assert greedy.stack.shape == (R, 2)
+
+
+def test_minmax_span_floor_keeps_small_differences_small():
+    q = np.array([[10.0, 10.5, 11.0]])
+    ok = np.ones((1, 3), bool)
+    np.testing.assert_allclose(mcts.minmax(q, ok), [[0.0, 0.5, 1.0]])
+    np.testing.assert_allclose(mcts.minmax(q, ok, floor=10.0), [[0.0, 0.05, 0.1]])
