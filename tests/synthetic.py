@@ -3,6 +3,8 @@
 import numpy as np
 
 import data
+import prior
+import rqvae
 
 
 def linear_episodes(n=40, T=60, obs_dim=4, act_dim=2, seed=0, regimes=(0.0,)):
@@ -32,3 +34,23 @@ def linear_episodes(n=40, T=60, obs_dim=4, act_dim=2, seed=0, regimes=(0.0,)):
             )
         )
     return eps
+
+
+def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overrides):
+    """Randomly initialized tiny RQ-VAE + prior behind the planner's interface."""
+    rq_cfg = rqvae.RQVAEConfig(
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        macro_len=macro_len,
+        context_len=context_len,
+        **{**rqvae.RQVAE_PRESETS["tiny"], "depth": depth, **overrides},
+    )
+    pr_over = {k: v for k, v in overrides.items() if k in ("n_layer", "n_head", "dropout")}
+    pr_cfg = prior.PriorConfig(
+        obs_dim=obs_dim,
+        codebook_size=rq_cfg.codebook_size,
+        depth=depth,
+        context_len=context_len,
+        **{**prior.PRIOR_PRESETS["tiny"], **pr_over},
+    )
+    return prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))

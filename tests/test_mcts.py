@@ -2,8 +2,7 @@ import numpy as np
 import torch
 
 import mcts
-import prior
-import rqvae
+from synthetic import tiny_latent_model
 
 
 class Fake:
@@ -228,24 +227,10 @@ def test_tree_depth_zero_is_greedy():
 
 def test_real_models_plan_without_shape_errors():
     torch.manual_seed(0)
-    rq_cfg = rqvae.RQVAEConfig(
-        obs_dim=5,
-        act_dim=2,
-        macro_len=3,
-        context_len=4,
-        **{**rqvae.RQVAE_PRESETS["tiny"], "depth": 2},
-    )
-    pr_cfg = prior.PriorConfig(
-        obs_dim=5,
-        codebook_size=rq_cfg.codebook_size,
-        depth=2,
-        context_len=4,
-        **prior.PRIOR_PRESETS["tiny"],
-    )
-    model = prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
+    model = tiny_latent_model(obs_dim=5, act_dim=2, macro_len=3, context_len=4, depth=2)
     R = 3
     obs = torch.randn(R, 5)
-    ctx = torch.randint(rq_cfg.codebook_size, (R, 4, 2))
+    ctx = torch.randint(model.rq.cfg.codebook_size, (R, 4, 2))
     pad = torch.tensor([[True, True, False, False], [False] * 4, [True] * 4])
     c = mcts.PlannerConfig(**{**mcts.PLANNER_PRESETS["tiny"], "n_completions": 2, "macro_len": 3})
     out = mcts.plan(model, obs, ctx, pad, c, gens(range(R)))

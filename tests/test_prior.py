@@ -7,6 +7,7 @@ import torch
 
 import prior
 import rqvae
+from synthetic import tiny_latent_model
 
 
 def tiny(**kw):
@@ -201,22 +202,17 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
 
 def test_latent_model_cached_queries_match_full_passes():
     torch.manual_seed(0)
-    rq_cfg = rqvae.RQVAEConfig(
+    model = tiny_latent_model(
         obs_dim=2,
         act_dim=2,
         macro_len=2,
         context_len=3,
-        codebook_size=8,
         depth=2,
-        width=32,
-        code_dim=16,
+        codebook_size=8,
         n_layer=2,
-        n_head=2,
         dropout=0.0,
     )
-    rq = rqvae.RQVAE(rq_cfg).eval()
-    pr = prior.Prior(tiny(n_layer=2)).eval()
-    model = prior.LatentModel(rq, pr)
+    rq, pr = model.rq, model.prior
     P, S, n = 3, 4, 2
     obs, ctx = torch.randn(P, 2), torch.randint(8, (P, 3, 2))
     pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
