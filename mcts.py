@@ -20,6 +20,7 @@ node, ``N`` outcomes, ``D`` depth, ``c`` context length, ``Nn`` nodes per tree (
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -136,8 +137,12 @@ class Tree:
 
 
 def keep_count(n_candidates, keep_frac: float):
-    """``max(1, ceil(keep_frac * n))`` (DESIGN.md "Keeping and duplicates")."""
-    return np.maximum(1, np.ceil(keep_frac * np.asarray(n_candidates) - 1e-9)).astype(int)
+    """``max(1, ceil(keep_frac * n))`` (DESIGN.md "Keeping and duplicates"), for an int or
+    a tensor of per-node counts (kept on its device)."""
+    x = keep_frac * n_candidates - 1e-9
+    if isinstance(x, torch.Tensor):
+        return x.ceil().clamp(min=1).long()
+    return max(1, math.ceil(x))
 
 
 def first_occurrence(stacks: torch.Tensor) -> torch.Tensor:
@@ -183,10 +188,10 @@ def expand_level(
     score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)  # (P, S)
     child_obs = obs_next.mean(2)  # (P, S, obs_dim)
     # keep the top max(1, ceil(kappa * distinct)) of each node, best first
-    K = int(keep_count(S, cfg.keep_frac))
+    K = keep_count(S, cfg.keep_frac)
     ranked = torch.where(ok, score, torch.full_like(score, -torch.inf))
     order = torch.sort(ranked, stable=True, dim=1, descending=True).indices[:, :K]  # (P, K)
-    n_keep = (cfg.keep_frac * ok.sum(1) - 1e-9).ceil().clamp(min=1)  # keep_count, on device
+    n_keep = keep_count(ok.sum(1), cfg.keep_frac)  # (P,), on the device
     keep_ok = (torch.arange(K, device=dev) < n_keep.unsqueeze(1)) & ok.gather(1, order)
     pick = lambda x: x.gather(
         1, order.view(P, K, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:])

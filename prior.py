@@ -115,6 +115,12 @@ def prior_nll(logits: torch.Tensor, codes: torch.Tensor, mask: torch.Tensor) -> 
     return out
 
 
+def shallower_sums(e: torch.Tensor) -> torch.Tensor:
+    """Code embeddings ``(..., D, w)`` -> partial sums of the shallower depths ``(..., D, w)``:
+    ``sum_{j<l} e_j`` at depth l (zero at depth 1), the depth head's input."""
+    return torch.cat([torch.zeros_like(e[..., :1, :]), e[..., :-1, :].cumsum(-2)], -2)
+
+
 def per_depth(values: float | Sequence[float], depth: int) -> list[float]:
     """A per-depth setting from one number or one per depth."""
     if isinstance(values, (int, float)):
@@ -181,7 +187,7 @@ class Prior(nn.Module):
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks."""
         h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs)  # (B, T, w)
         e = self.code_emb(codes)  # (B, T, D, w)
-        partial = torch.cat([torch.zeros_like(e[:, :, :1]), e[:, :, :-1].cumsum(2)], 2)
+        partial = shallower_sums(e)
         D = self.cfg.depth
         hd = h.unsqueeze(2).expand(-1, -1, D, -1)
         d = self.depth_emb.expand_as(hd)
@@ -244,7 +250,7 @@ class Prior(nn.Module):
         -> ``(N, m)``."""
         h = h.unsqueeze(1).expand(-1, stacks.shape[1], -1)
         e = self.code_emb(stacks)
-        partial = torch.cat([torch.zeros_like(e[:, :, :1]), e[:, :, :-1].cumsum(2)], 2)
+        partial = shallower_sums(e)
         logp = 0
         for l in range(self.cfg.depth):
             lp = F.log_softmax(self.head_logits(h, partial[:, :, l], l), -1)

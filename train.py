@@ -444,14 +444,11 @@ def from_dict(d: dict) -> TrainConfig:
     sub = {
         "rqvae": rqvae.RQVAEConfig,
         "prior": prior.PriorConfig,
-        "planner": mcts.PlannerConfig,
         "stage1": StageConfig,
         "stage2": StageConfig,
-        "eval": evaluate.EvalSettings,
     }
     kw = {k: (sub[k](**v) if k in sub else v) for k, v in d.items()}
-    kw["planner"] = evaluate.saved_planner(d)
-    kw["eval"] = evaluate.saved_eval(d)
+    kw.update(planner=evaluate.saved_planner(d), eval=evaluate.saved_eval(d))  # lists -> tuples
     return TrainConfig(**kw)
 
 
