@@ -1,0 +1,208 @@
+"""Does the planner's score pick better macro-actions? Checked against the simulator (not a test).
+
+    python bench/q_check.py --checkpoint runs/<run> [--states 48] [--horizon 150]
+
+The H = 0 agent drives R episodes; at a few times it pauses and, for every paused state, the
+prior's greedy stack and ``--candidates`` sampled stacks are scored exactly as
+``mcts.build_tree`` scores them (``G^(L) + gamma^L G(next)`` over N outcomes). Each candidate
+is then *executed* from a copy of the simulator state (same hidden force and force noise),
+followed by ``--horizon`` steps of the dataset's behavior policy (common random numbers across
+the candidates of a state). That gives the true discounted Q of every candidate, so we can
+ask: does the predicted score rank candidates within a state, and does the top-scored one
+beat the greedy one?
+"""
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import collect  # noqa: E402
+import envs  # noqa: E402
+import evaluate  # noqa: E402
+import mcts  # noqa: E402
+import train  # noqa: E402
+
+
+def force_wrapper(env) -> envs.RandomWalkForce:
+    while not isinstance(env, envs.RandomWalkForce):
+        env = env.env
+    return env
+
+
+def clone(name, env):
+    """A fresh env in the exact simulator and hidden-force state of ``env``."""
+    new = envs.make_env(name, force_wrapper(env).fmax, seed=0)
+    src, dst = env.unwrapped, new.unwrapped
+    dst.set_state(src.data.qpos.copy(), src.data.qvel.copy())
+    f, g = force_wrapper(env), force_wrapper(new)
+    g.force, g._rng = f.force, copy.deepcopy(f._rng)
+    return new
+
+
+def within_corr(x, y):
+    """Mean over rows of the Pearson correlation of x and y along the last axis."""
+    x = x - x.mean(1, keepdims=True)
+    y = y - y.mean(1, keepdims=True)
+    den = np.sqrt((x**2).sum(1) * (y**2).sum(1))
+    ok = den > 0
+    return float(((x * y).sum(1)[ok] / den[ok]).mean())
+
+
+@torch.no_grad()
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--episodes", type=int, default=24, help="episodes driven by the H=0 agent")
+    p.add_argument("--pause-at", type=int, nargs="+", default=[30, 90, 150])
+    p.add_argument("--candidates", type=int, default=16)
+    p.add_argument("--horizon", type=int, default=150)
+    p.add_argument("--regimes", type=float, nargs="+", default=[0.0, 2.5, 5.0])
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default="", help="save the per-candidate arrays (.npz)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    model, norm, saved = evaluate.load_run(args.checkpoint)
+    cfg = train.from_dict(saved)
+    pl, rq = cfg.planner, model.rq
+    L, c, gamma = cfg.macro_len, cfg.context_len, cfg.gamma
+    name = saved["env"]
+    spec = envs.get_spec(name)
+    scores = json.loads((Path("policies") / name / "snapshots.json").read_text())
+    _, medium, _ = collect.pick_snapshots(name, scores)
+    actor = collect.load_actor(Path("policies") / name / f"{medium}.pt")
+
+    regimes = [args.regimes[i % len(args.regimes)] for i in range(args.episodes)]
+    batch = envs.EnvBatch(name, regimes)
+    R, T = batch.num, max(args.pause_at) + 1
+    obs_h = np.zeros((R, T + L + 1, spec.obs_dim), np.float32)
+    act_h = np.zeros((R, T + L, spec.act_dim), np.float32)
+    rew_h = np.zeros((R, T + L))
+    obs_h[:, 0] = batch.reset([args.seed * 1000 + i for i in range(R)])
+    gens = [torch.Generator().manual_seed(args.seed * 1000 + i) for i in range(R)]
+    h0 = mcts.PlannerConfig(**{**vars(pl), "tree_depth": 0})
+    rec = {k: [] for k in ("pred", "pred2", "crn", "crn2", "GL", "Gn", "logit", "Q", "GLtrue", "regime")}
+    t = 0
+    while t < T and not batch.done.all():
+        live = np.flatnonzero(~batch.done)
+        tok, pad = evaluate.context_tokens(obs_h[live], act_h[live], rew_h[live], t, L, c, gamma)
+        tok = norm.normalize(tok)
+        tok[pad] = 0.0
+        codes = rq.encode(torch.from_numpy(tok), torch.from_numpy(pad))
+        obs = torch.from_numpy(obs_h[live, t])
+        padt = torch.from_numpy(pad)
+        if t in args.pause_at:
+            node = model.node(obs, codes, padt)
+            P, S, N = len(live), args.candidates, pl.n_outcomes
+            g = torch.Generator().manual_seed(args.seed * 7 + t)
+            u = torch.rand(P, S, codes.shape[-1], generator=g)
+            cand, logit = model.sample(node, S, 1, u, pl.sample_temperature, pl.sample_top)
+            stacks = torch.cat([model.greedy(node).unsqueeze(1), cand], 1)  # greedy first
+            lp = model.prior.log_prob_from(node["h"], stacks)
+            GL = model.current_return(node, stacks)
+            uo = torch.rand(P, S + 1, N, codes.shape[-1], generator=g)
+            out = model.sample_outcomes(node, stacks, N, uo, pl.sample_temperature, pl.sample_top)
+            Gn, _ = model.decode_next(node, stacks, out)
+            pred = (GL.unsqueeze(-1) + gamma**L * Gn).mean(-1)
+            # the same scores with fresh outcome draws, and with one draw shared by the
+            # candidates of a state (common random numbers)
+            uo2 = torch.rand(P, S + 1, N, codes.shape[-1], generator=g)
+            o2 = model.sample_outcomes(node, stacks, N, uo2, pl.sample_temperature, pl.sample_top)
+            pred2 = (GL.unsqueeze(-1) + gamma**L * model.decode_next(node, stacks, o2)[0]).mean(-1)
+            uo3 = uo2[:, :1].expand_as(uo2)
+            o3 = model.sample_outcomes(node, stacks, N, uo3, pl.sample_temperature, pl.sample_top)
+            pred3 = (GL.unsqueeze(-1) + gamma**L * model.decode_next(node, stacks, o3)[0]).mean(-1)
+            uo4 = torch.rand(P, 1, N, codes.shape[-1], generator=g).expand_as(uo2)
+            o4 = model.sample_outcomes(node, stacks, N, uo4, pl.sample_temperature, pl.sample_top)
+            pred4 = (GL.unsqueeze(-1) + gamma**L * model.decode_next(node, stacks, o4)[0]).mean(-1)
+            rec["pred2"].append(pred2.numpy())
+            rec["crn"].append(pred3.numpy())
+            rec["crn2"].append(pred4.numpy())
+            acts = torch.stack(
+                [model.macro_action(node, stacks[:, s]) for s in range(S + 1)], 1
+            ).numpy()  # (P, S+1, L, a)
+            Q, GLt = rollout_q(name, batch, live, acts, actor, args, gamma, L, t)
+            for k, v in (("pred", pred), ("GL", GL), ("Gn", Gn.mean(-1)), ("logit", lp)):
+                rec[k].append(v.numpy())
+            rec["Q"].append(Q)
+            rec["GLtrue"].append(GLt)
+            rec["regime"].append(np.array(batch.regimes)[live])
+        actions = mcts.plan(model, obs, codes, padt, h0, [gens[i] for i in live]).actions.numpy()
+        for j in range(L):
+            a = np.zeros((R, spec.act_dim))
+            a[live] = actions[:, j]
+            running = ~batch.done
+            o, r, _, _ = batch.step(a)
+            act_h[running, t], rew_h[running, t] = a[running], r[running]
+            obs_h[:, t + 1] = o
+            t += 1
+    batch.close()
+    d = {k: np.concatenate(v) for k, v in rec.items()}
+    report(d)
+    if args.out:
+        np.savez(args.out, **d)
+
+
+def rollout_q(name, batch, live, acts, actor, args, gamma, L, t):
+    """True discounted return of each candidate macro-action then the behavior policy."""
+    P, S = acts.shape[:2]
+    sims = [clone(name, batch.envs[i]) for i in live for _ in range(S)]
+    alive = np.ones(P * S, dtype=bool)
+    ret = np.zeros(P * S)
+    GL = np.zeros(P * S)
+    g = torch.Generator().manual_seed(args.seed * 31 + t)
+    obs = None
+    for k in range(L + args.horizon):
+        if k < L:
+            a = acts[:, :, k].reshape(P * S, -1)
+        else:
+            h = actor.latent_pi(torch.as_tensor(obs, dtype=torch.float32))
+            mu, log_std = actor.mu(h), actor.log_std(h).clamp(-20, 2)
+            eps = torch.randn(P, 1, mu.shape[-1], generator=g).expand(-1, S, -1).reshape(mu.shape)
+            a = torch.tanh(mu + log_std.exp() * eps).numpy()
+        obs = np.zeros((P * S, batch.envs[0].observation_space.shape[0]))
+        for i in np.flatnonzero(alive):
+            o, r, term, trunc, _ = sims[i].step(a[i])
+            obs[i] = o
+            ret[i] += gamma**k * r
+            if k < L:
+                GL[i] += gamma**k * r
+            alive[i] = not (term or trunc)
+    for e in sims:
+        e.close()
+    return ret.reshape(P, S), GL.reshape(P, S)
+
+
+def report(d):
+    pred, Q = d["pred"], d["Q"]
+    P = len(Q)
+    best = pred[:, 1:].argmax(1) + 1
+    rows = np.arange(P)
+    print(f"{P} states, {Q.shape[1] - 1} sampled candidates + the greedy stack each")
+    print(f"within-state corr(pred score, true Q): {within_corr(pred, Q):+.3f}")
+    print(f"within-state corr(pred G^(L), true G^(L)): {within_corr(d['GL'], d['GLtrue']):+.3f}")
+    Gn_true = Q - d["GLtrue"]
+    print(f"within-state corr(pred G_next, true rest): {within_corr(d['Gn'], Gn_true):+.3f}")
+    print(f"within-state corr(prior log-prob, true Q): {within_corr(d['logit'], Q):+.3f}")
+    print(f"across-state corr(pred, Q) of greedy: {np.corrcoef(pred[:, 0], Q[:, 0])[0, 1]:+.3f}")
+    print(f"true Q  greedy {Q[:, 0].mean():.2f} | sampled mean {Q[:, 1:].mean():.2f} | "
+          f"top-scored sample {Q[rows, best].mean():.2f} | best possible {Q.max(1).mean():.2f}")
+    diff = Q[rows, best] - Q[:, 0]
+    print(f"top-scored minus greedy: {diff.mean():+.2f} +- {diff.std() / np.sqrt(P):.2f}")
+    print(f"within-state corr(pred, pred with fresh outcomes): {within_corr(pred, d['pred2']):+.3f}")
+    print(f"  same with common outcome draws: {within_corr(d['crn'], d['crn2']):+.3f}; "
+          f"corr(crn score, true Q) {within_corr(d['crn'], Q):+.3f}")
+    print(f"spread within a state: G^(L) {d['GL'][:, 1:].std(1).mean():.2f}, "
+          f"gamma^L G_next {0.97 * d['Gn'][:, 1:].std(1).mean():.2f}, "
+          f"true G^(L) {d['GLtrue'][:, 1:].std(1).mean():.3f}")
+    spread = Q[:, 1:].std(1).mean()
+    print(f"true-Q spread within a state {spread:.2f}, predicted {pred[:, 1:].std(1).mean():.2f}")
+
+
+if __name__ == "__main__":
+    main()
