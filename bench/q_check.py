@@ -86,7 +86,8 @@ def main():
     obs_h[:, 0] = batch.reset([args.seed * 1000 + i for i in range(R)])
     gens = [torch.Generator().manual_seed(args.seed * 1000 + i) for i in range(R)]
     h0 = mcts.PlannerConfig(**{**vars(pl), "tree_depth": 0})
-    rec = {k: [] for k in ("pred", "pred2", "crn", "crn2", "GL", "Gn", "logit", "Q", "GLtrue", "regime")}
+    keys = "pred pred2 crn crn2 GL Gn logit Q GLtrue regime".split()
+    rec = {k: [] for k in keys}
     t = 0
     while t < T and not batch.done.all():
         live = np.flatnonzero(~batch.done)
@@ -105,29 +106,26 @@ def main():
             stacks = torch.cat([model.greedy(node).unsqueeze(1), cand], 1)  # greedy first
             lp = model.prior.log_prob_from(node["h"], stacks)
             GL = model.current_return(node, stacks)
-            uo = torch.rand(P, S + 1, N, codes.shape[-1], generator=g)
-            out = model.sample_outcomes(node, stacks, N, uo, pl.sample_temperature, pl.sample_top)
-            Gn, _ = model.decode_next(node, stacks, out)
-            pred = (GL.unsqueeze(-1) + gamma**L * Gn).mean(-1)
-            # the same scores with fresh outcome draws, and with one draw shared by the
-            # candidates of a state (common random numbers)
-            uo2 = torch.rand(P, S + 1, N, codes.shape[-1], generator=g)
-            o2 = model.sample_outcomes(node, stacks, N, uo2, pl.sample_temperature, pl.sample_top)
-            pred2 = (GL.unsqueeze(-1) + gamma**L * model.decode_next(node, stacks, o2)[0]).mean(-1)
-            uo3 = uo2[:, :1].expand_as(uo2)
-            o3 = model.sample_outcomes(node, stacks, N, uo3, pl.sample_temperature, pl.sample_top)
-            pred3 = (GL.unsqueeze(-1) + gamma**L * model.decode_next(node, stacks, o3)[0]).mean(-1)
-            uo4 = torch.rand(P, 1, N, codes.shape[-1], generator=g).expand_as(uo2)
-            o4 = model.sample_outcomes(node, stacks, N, uo4, pl.sample_temperature, pl.sample_top)
-            pred4 = (GL.unsqueeze(-1) + gamma**L * model.decode_next(node, stacks, o4)[0]).mean(-1)
+            shape, xi, rho = (P, S + 1, N, codes.shape[-1]), pl.sample_temperature, pl.sample_top
+
+            def score(uo):  # exactly mcts.expand_level's score, for given outcome uniforms
+                out = model.sample_outcomes(node, stacks, N, uo, xi, rho)
+                Gn = model.decode_next(node, stacks, out)[0]
+                return (GL.unsqueeze(-1) + gamma**L * Gn).mean(-1), Gn.mean(-1)
+
+            pred, Gn = score(torch.rand(shape, generator=g))
+            # the same with fresh outcome draws, and with draws shared by a state's candidates
+            # (common random numbers), twice
+            pred2 = score(torch.rand(shape, generator=g))[0]
+            crn = [score(torch.rand(P, 1, *shape[2:], generator=g).expand(shape))[0] for _ in "ab"]
             rec["pred2"].append(pred2.numpy())
-            rec["crn"].append(pred3.numpy())
-            rec["crn2"].append(pred4.numpy())
-            acts = torch.stack(
-                [model.macro_action(node, stacks[:, s]) for s in range(S + 1)], 1
-            ).numpy()  # (P, S+1, L, a)
+            rec["crn"].append(crn[0].numpy())
+            rec["crn2"].append(crn[1].numpy())
+            # decoded macro-actions of all candidates, one decoder call (P, S+1, L, a)
+            acts = model._decode(node, stacks.unsqueeze(2))["actions"][:, :, 0].clamp(-1, 1)
+            acts = acts.numpy()
             Q, GLt = rollout_q(name, batch, live, acts, actor, args, gamma, L, t)
-            for k, v in (("pred", pred), ("GL", GL), ("Gn", Gn.mean(-1)), ("logit", lp)):
+            for k, v in (("pred", pred), ("GL", GL), ("Gn", Gn), ("logit", lp)):
                 rec[k].append(v.numpy())
             rec["Q"].append(Q)
             rec["GLtrue"].append(GLt)
@@ -190,16 +188,23 @@ def report(d):
     print(f"within-state corr(pred G_next, true rest): {within_corr(d['Gn'], Gn_true):+.3f}")
     print(f"within-state corr(prior log-prob, true Q): {within_corr(d['logit'], Q):+.3f}")
     print(f"across-state corr(pred, Q) of greedy: {np.corrcoef(pred[:, 0], Q[:, 0])[0, 1]:+.3f}")
-    print(f"true Q  greedy {Q[:, 0].mean():.2f} | sampled mean {Q[:, 1:].mean():.2f} | "
-          f"top-scored sample {Q[rows, best].mean():.2f} | best possible {Q.max(1).mean():.2f}")
+    print(
+        f"true Q  greedy {Q[:, 0].mean():.2f} | sampled mean {Q[:, 1:].mean():.2f} | "
+        f"top-scored sample {Q[rows, best].mean():.2f} | best possible {Q.max(1).mean():.2f}"
+    )
     diff = Q[rows, best] - Q[:, 0]
     print(f"top-scored minus greedy: {diff.mean():+.2f} +- {diff.std() / np.sqrt(P):.2f}")
-    print(f"within-state corr(pred, pred with fresh outcomes): {within_corr(pred, d['pred2']):+.3f}")
-    print(f"  same with common outcome draws: {within_corr(d['crn'], d['crn2']):+.3f}; "
-          f"corr(crn score, true Q) {within_corr(d['crn'], Q):+.3f}")
-    print(f"spread within a state: G^(L) {d['GL'][:, 1:].std(1).mean():.2f}, "
-          f"gamma^L G_next {0.97 * d['Gn'][:, 1:].std(1).mean():.2f}, "
-          f"true G^(L) {d['GLtrue'][:, 1:].std(1).mean():.3f}")
+    redo = within_corr(pred, d["pred2"])
+    print(f"within-state corr(pred, pred with fresh outcomes): {redo:+.3f}")
+    print(
+        f"  same with common outcome draws: {within_corr(d['crn'], d['crn2']):+.3f}; "
+        f"corr(crn score, true Q) {within_corr(d['crn'], Q):+.3f}"
+    )
+    print(
+        f"spread within a state: G^(L) {d['GL'][:, 1:].std(1).mean():.2f}, "
+        f"G_next {d['Gn'][:, 1:].std(1).mean():.2f}, "
+        f"true G^(L) {d['GLtrue'][:, 1:].std(1).mean():.3f}"
+    )
     spread = Q[:, 1:].std(1).mean()
     print(f"true-Q spread within a state {spread:.2f}, predicted {pred[:, 1:].std(1).mean():.2f}")
 
