@@ -122,6 +122,18 @@ def context_tokens(obs_hist, act_hist, rew_hist, t: int, L: int, c: int, gamma: 
     return tokens, pad
 
 
+def step_logged(batch: envs.EnvBatch, live, action, t: int, obs_hist, act_hist, rew_hist):
+    """Step the live slots with ``action`` ``(len(live), act_dim)`` and log step t in place.
+    -> the slots that were running."""
+    a = np.zeros((batch.num, act_hist.shape[-1]))
+    a[live] = action
+    running = ~batch.done
+    o, r, _, _ = batch.step(a)
+    act_hist[running, t], rew_hist[running, t] = a[running], r[running]
+    obs_hist[:, t + 1] = o
+    return running
+
+
 @torch.no_grad()
 def run_episodes(
     model: prior.LatentModel,
@@ -169,12 +181,7 @@ def run_episodes(
         actions = out.actions.cpu().numpy()  # (R_live, L, act_dim)
         times.append((time.perf_counter() - t0, len(live)))
         for j in range(min(every, T - t)):
-            a = np.zeros((R, spec.act_dim))
-            a[live] = actions[:, j]
-            running = ~batch.done
-            o, r, term, trunc = batch.step(a)
-            act_hist[running, t], rew_hist[running, t] = a[running], r[running]
-            obs_hist[:, t + 1] = o
+            running = step_logged(batch, live, actions[:, j], t, obs_hist, act_hist, rew_hist)
             length[running] += 1
             t += 1
             if batch.done.all():

@@ -132,12 +132,7 @@ def main():
             rec["regime"].append(np.array(batch.regimes)[live])
         actions = mcts.plan(model, obs, codes, padt, h0, [gens[i] for i in live]).actions.numpy()
         for j in range(L):
-            a = np.zeros((R, spec.act_dim))
-            a[live] = actions[:, j]
-            running = ~batch.done
-            o, r, _, _ = batch.step(a)
-            act_h[running, t], rew_h[running, t] = a[running], r[running]
-            obs_h[:, t + 1] = o
+            evaluate.step_logged(batch, live, actions[:, j], t, obs_h, act_h, rew_h)
             t += 1
     batch.close()
     d = {k: np.concatenate(v) for k, v in rec.items()}
