@@ -9,7 +9,8 @@ is then *executed* from a copy of the simulator state (same hidden force and for
 followed by ``--horizon`` steps of the dataset's behavior policy (common random numbers across
 the candidates of a state). That gives the true discounted Q of every candidate, so we can
 ask: does the predicted score rank candidates within a state, and does the top-scored one
-beat the greedy one?
+beat the greedy one? A second rollout with other behavior-policy noise gives the noise
+ceiling: how much of the true Q spread within a state the candidate itself decides.
 """
 
 import argparse
@@ -86,7 +87,7 @@ def main():
     obs_h[:, 0] = batch.reset([args.seed * 1000 + i for i in range(R)])
     gens = [torch.Generator().manual_seed(args.seed * 1000 + i) for i in range(R)]
     h0 = mcts.PlannerConfig(**{**vars(pl), "tree_depth": 0})
-    keys = "pred pred2 crn crn2 GL Gn logit Q GLtrue regime".split()
+    keys = "pred pred2 crn crn2 GL Gn Gcur logit Q Q2 GLtrue regime".split()
     rec = {k: [] for k in keys}
     t = 0
     while t < T and not batch.done.all():
@@ -122,9 +123,12 @@ def main():
             rec["crn"].append(crn[0].numpy())
             rec["crn2"].append(crn[1].numpy())
             # decoded macro-actions of all candidates, one decoder call (P, S+1, L, a)
-            acts = model._decode(node, stacks.unsqueeze(2))["actions"][:, :, 0].clamp(-1, 1)
-            acts = acts.numpy()
-            Q, GLt = rollout_q(name, batch, live, acts, actor, args, gamma, L, t)
+            f = model._decode(node, stacks.unsqueeze(2))
+            acts = f["actions"][:, :, 0].clamp(-1, 1).numpy()
+            rec["Gcur"].append(f["G"][:, :, 0].numpy())  # the current token's own decoded G
+            Q, GLt = rollout_q(name, batch, live, acts, actor, args, gamma, L, args.seed * 31 + t)
+            # the noise ceiling: the same candidates, another draw of the behavior policy's noise
+            rec["Q2"].append(rollout_q(name, batch, live, acts, actor, args, gamma, L, -1 - t)[0])
             for k, v in (("pred", pred), ("GL", GL), ("Gn", Gn), ("logit", lp)):
                 rec[k].append(v.numpy())
             rec["Q"].append(Q)
@@ -141,14 +145,14 @@ def main():
         np.savez(args.out, **d)
 
 
-def rollout_q(name, batch, live, acts, actor, args, gamma, L, t):
+def rollout_q(name, batch, live, acts, actor, args, gamma, L, seed):
     """True discounted return of each candidate macro-action then the behavior policy."""
     P, S = acts.shape[:2]
     sims = [clone(name, batch.envs[i]) for i in live for _ in range(S)]
     alive = np.ones(P * S, dtype=bool)
     ret = np.zeros(P * S)
     GL = np.zeros(P * S)
-    g = torch.Generator().manual_seed(args.seed * 31 + t)
+    g = torch.Generator().manual_seed(seed % 2**31)
     obs = None
     for k in range(L + args.horizon):
         if k < L:
@@ -181,6 +185,7 @@ def report(d):
     print(f"within-state corr(pred G^(L), true G^(L)): {within_corr(d['GL'], d['GLtrue']):+.3f}")
     Gn_true = Q - d["GLtrue"]
     print(f"within-state corr(pred G_next, true rest): {within_corr(d['Gn'], Gn_true):+.3f}")
+    print(f"within-state corr(current token G, true Q): {within_corr(d['Gcur'], Q):+.3f}")
     print(f"within-state corr(prior log-prob, true Q): {within_corr(d['logit'], Q):+.3f}")
     print(f"across-state corr(pred, Q) of greedy: {np.corrcoef(pred[:, 0], Q[:, 0])[0, 1]:+.3f}")
     print(
@@ -199,6 +204,10 @@ def report(d):
         f"spread within a state: G^(L) {d['GL'][:, 1:].std(1).mean():.2f}, "
         f"G_next {d['Gn'][:, 1:].std(1).mean():.2f}, "
         f"true G^(L) {d['GLtrue'][:, 1:].std(1).mean():.3f}"
+    )
+    ceiling = within_corr(Q, d["Q2"])
+    print(
+        f"noise ceiling: within-state corr(true Q, true Q with other policy noise) {ceiling:+.3f}"
     )
     spread = Q[:, 1:].std(1).mean()
     print(f"true-Q spread within a state {spread:.2f}, predicted {pred[:, 1:].std(1).mean():.2f}")
