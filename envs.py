@@ -13,10 +13,12 @@ Shapes: ``R`` parallel envs, ``obs_dim`` / ``act_dim`` from the env.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 
@@ -166,6 +168,29 @@ def make_env(name: str, regime: float | str = 0.0, pomdp: bool = False, seed: in
         env = RandomWalkForce(env, fmax)
     env.reset(seed=seed)
     return env
+
+
+def clone_env(name: str, env: gym.Env) -> gym.Env:
+    """A new MuJoCo env in the exact state of ``env``: MuJoCo's integration state (solver warm
+    start included), the hidden force and its noise generator. Both then step identically under
+    the same actions (simulator ground truth, e.g. ``bench/q_check.py``). The new env's step
+    counter starts at 0."""
+    if name in ADROIT:
+        raise ValueError(f"clone_env covers the MuJoCo locomotion envs, not Adroit ({name})")
+    src = env
+    while not isinstance(src, RandomWalkForce):
+        src = src.env
+    new = make_env(name, src.fmax, seed=0)
+    dst = new
+    while not isinstance(dst, RandomWalkForce):
+        dst = dst.env
+    m, sig = src.unwrapped.model, mujoco.mjtState.mjSTATE_INTEGRATION  # incl. warm start
+    state = np.empty(mujoco.mj_stateSize(m, sig))
+    mujoco.mj_getState(m, src.unwrapped.data, state, sig)
+    mujoco.mj_setState(dst.unwrapped.model, dst.unwrapped.data, state, sig)
+    mujoco.mj_forward(dst.unwrapped.model, dst.unwrapped.data)
+    dst.force, dst._rng = src.force, copy.deepcopy(src._rng)
+    return new
 
 
 class EnvBatch:

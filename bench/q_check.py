@@ -14,7 +14,6 @@ ceiling: how much of the true Q spread within a state the candidate itself decid
 """
 
 import argparse
-import copy
 import json
 import sys
 from pathlib import Path
@@ -28,22 +27,6 @@ import envs  # noqa: E402
 import evaluate  # noqa: E402
 import mcts  # noqa: E402
 import train  # noqa: E402
-
-
-def force_wrapper(env) -> envs.RandomWalkForce:
-    while not isinstance(env, envs.RandomWalkForce):
-        env = env.env
-    return env
-
-
-def clone(name, env):
-    """A fresh env in the exact simulator and hidden-force state of ``env``."""
-    new = envs.make_env(name, force_wrapper(env).fmax, seed=0)
-    src, dst = env.unwrapped, new.unwrapped
-    dst.set_state(src.data.qpos.copy(), src.data.qvel.copy())
-    f, g = force_wrapper(env), force_wrapper(new)
-    g.force, g._rng = f.force, copy.deepcopy(f._rng)
-    return new
 
 
 def within_corr(x, y):
@@ -148,7 +131,7 @@ def main():
 def rollout_q(name, batch, live, acts, actor, args, gamma, L, seed):
     """True discounted return of each candidate macro-action then the behavior policy."""
     P, S = acts.shape[:2]
-    sims = [clone(name, batch.envs[i]) for i in live for _ in range(S)]
+    sims = [envs.clone_env(name, batch.envs[i]) for i in live for _ in range(S)]
     alive = np.ones(P * S, dtype=bool)
     ret = np.zeros(P * S)
     GL = np.zeros(P * S)

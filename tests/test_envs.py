@@ -110,3 +110,19 @@ def test_env_batch_stops_finished_slots():
         total += 1
         assert o is not batch.obs  # a fresh array every step
     assert total < 1000
+
+
+def test_clone_env_steps_identically():
+    env = envs.make_env("hopper", 5.0, seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, 3))
+    twin = envs.clone_env("hopper", env)
+    for _ in range(30):
+        a = rng.uniform(-1, 1, 3)
+        o1, r1, t1, _, _ = env.step(a)
+        o2, r2, t2, _, _ = twin.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2 and t1 == t2
+    with pytest.raises(ValueError, match="not Adroit"):
+        envs.clone_env("pen", env)
