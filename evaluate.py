@@ -287,6 +287,8 @@ def evaluate(
     default_out = Path(run_dir) / "eval"
     if compare:
         default_out = default_out / ("compare__" + "__".join(labels).replace("=", "-"))
+    if settings.seed:  # another episode set: never overwrite the results of seed 0
+        default_out = default_out / f"seed{settings.seed}"
     write_results(results, Path(out_dir or default_out))
     return results
 

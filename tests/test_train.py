@@ -114,6 +114,12 @@ def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
     res = evaluate.evaluate(run, evaluate.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",)),
                             compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
     assert "tree_depth=0 - tree_depth=2" in res["paired"]
+    out = run / "eval/compare__tree_depth-2__tree_depth-0"
+    first = (out / "results.json").read_text()
+    evaluate.evaluate(run, evaluate.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",), seed=1),
+                      compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
+    assert (out / "results.json").read_text() == first  # another episode set: its own folder
+    assert (out / "seed1/results.json").is_file()
 
 
 def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
