@@ -82,11 +82,13 @@ class Actor(nn.Module):
         self.log_std = nn.Linear(hidden, act_dim)
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
-        """Sample squashed-Gaussian actions ``(R, act_dim)`` for observations ``(R, obs_dim)``."""
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None, eps=None):
+        """Sample squashed-Gaussian actions ``(R, act_dim)`` for observations ``(R, obs_dim)``;
+        ``eps`` ``(R, act_dim)`` gives the standard-normal noise instead of ``generator``."""
         h = self.latent_pi(torch.as_tensor(obs, dtype=torch.float32))
         mu, log_std = self.mu(h), self.log_std(h).clamp(-20, 2)
-        eps = torch.randn(mu.shape, generator=generator)
+        if eps is None:
+            eps = torch.randn(mu.shape, generator=generator)
         return torch.tanh(mu + log_std.exp() * eps).numpy().astype(np.float64)
 
 

@@ -177,13 +177,13 @@ def clone_env(name: str, env: gym.Env) -> gym.Env:
     counter starts at 0."""
     if name in ADROIT:
         raise ValueError(f"clone_env covers the MuJoCo locomotion envs, not Adroit ({name})")
-    src = env
-    while not isinstance(src, RandomWalkForce):
-        src = src.env
+
+    def force(e):  # the RandomWalkForce layer of a wrapper chain
+        return e if isinstance(e, RandomWalkForce) else force(e.env)
+
+    src = force(env)
     new = make_env(name, src.fmax, seed=0)
-    dst = new
-    while not isinstance(dst, RandomWalkForce):
-        dst = dst.env
+    dst = force(new)
     m, sig = src.unwrapped.model, mujoco.mjtState.mjSTATE_INTEGRATION  # incl. warm start
     state = np.empty(mujoco.mj_stateSize(m, sig))
     mujoco.mj_getState(m, src.unwrapped.data, state, sig)

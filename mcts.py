@@ -158,6 +158,22 @@ def uniforms(generators, shape) -> torch.Tensor:
     return torch.stack([torch.rand(shape, generator=g) for g in generators])
 
 
+def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
+    """Alg. steps 2-4 for candidates ``(P, S, D)`` of P nodes, with outcome uniforms
+    ``(P, S, N, D)``: G^(L) from the decoder's current-step head, N outcome stacks from the
+    prior, decoded. -> score ``mean_n(G^(L) + gamma^L G(next))`` ``(P, S)``, G^(L) ``(P, S)``,
+    G(next) ``(P, S, N)``, next observations ``(P, S, N, obs_dim)``."""
+    GL = model.current_return(node, stacks)
+    outcomes = model.sample_outcomes(
+        node, stacks, u.shape[2], u, cfg.sample_temperature, cfg.sample_top
+    )
+    G_next, obs_next = model.decode_next(node, stacks, outcomes)
+    # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
+    # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
+    score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)
+    return score, GL, G_next, obs_next
+
+
 def expand_level(
     model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, n_complete, generators
 ):
@@ -177,15 +193,9 @@ def expand_level(
     u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
     stacks, logit = model.sample(node, n_coarse, n_complete, u, xi, rho)  # (P, S, D), (P, S)
     ok = first_occurrence(stacks) & parent_ok.reshape(P, 1).to(dev)  # duplicates merged
-    # 2. G^(L) of each candidate from the decoder's current-step head
-    GL = model.current_return(node, stacks)  # (P, S)
-    # 3. N outcome stacks per candidate from the prior, 4. decoded
+    # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
     u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
-    outcomes = model.sample_outcomes(node, stacks, No, u, xi, rho)  # (P, S, N, D)
-    G_next, obs_next = model.decode_next(node, stacks, outcomes)  # (P, S, N), (P, S, N, o)
-    # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
-    # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
-    score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)  # (P, S)
+    score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
     child_obs = obs_next.mean(2)  # (P, S, obs_dim)
     # keep the top max(1, ceil(kappa * distinct)) of each node, best first
     K = keep_count(S, cfg.keep_frac)

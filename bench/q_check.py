@@ -89,19 +89,16 @@ def main():
             cand, logit = model.sample(node, S, 1, u, pl.sample_temperature, pl.sample_top)
             stacks = torch.cat([model.greedy(node).unsqueeze(1), cand], 1)  # greedy first
             lp = model.prior.log_prob_from(node["h"], stacks)
-            GL = model.current_return(node, stacks)
-            shape, xi, rho = (P, S + 1, N, codes.shape[-1]), pl.sample_temperature, pl.sample_top
-
-            def score(uo):  # exactly mcts.expand_level's score, for given outcome uniforms
-                out = model.sample_outcomes(node, stacks, N, uo, xi, rho)
-                Gn = model.decode_next(node, stacks, out)[0]
-                return (GL.unsqueeze(-1) + gamma**L * Gn).mean(-1), Gn.mean(-1)
-
-            pred, Gn = score(torch.rand(shape, generator=g))
+            shape = (P, S + 1, N, codes.shape[-1])
+            score = lambda uo: mcts.score_candidates(model, node, stacks, uo, pl)[0]
+            pred, GL, Gn, _ = mcts.score_candidates(
+                model, node, stacks, torch.rand(shape, generator=g), pl
+            )
+            Gn = Gn.mean(-1)
             # the same with fresh outcome draws, and with draws shared by a state's candidates
             # (common random numbers), twice
-            pred2 = score(torch.rand(shape, generator=g))[0]
-            crn = [score(torch.rand(P, 1, *shape[2:], generator=g).expand(shape))[0] for _ in "ab"]
+            pred2 = score(torch.rand(shape, generator=g))
+            crn = [score(torch.rand(P, 1, *shape[2:], generator=g).expand(shape)) for _ in "ab"]
             rec["pred2"].append(pred2.numpy())
             rec["crn"].append(crn[0].numpy())
             rec["crn2"].append(crn[1].numpy())
@@ -141,10 +138,9 @@ def rollout_q(name, batch, live, acts, actor, args, gamma, L, seed):
         if k < L:
             a = acts[:, :, k].reshape(P * S, -1)
         else:
-            h = actor.latent_pi(torch.as_tensor(obs, dtype=torch.float32))
-            mu, log_std = actor.mu(h), actor.log_std(h).clamp(-20, 2)
-            eps = torch.randn(P, 1, mu.shape[-1], generator=g).expand(-1, S, -1).reshape(mu.shape)
-            a = torch.tanh(mu + log_std.exp() * eps).numpy()
+            # the same policy noise for all candidates of a state (common random numbers)
+            eps = torch.randn(P, 1, acts.shape[-1], generator=g).expand(-1, S, -1)
+            a = actor.act(obs, eps=eps.reshape(P * S, -1))
         obs = np.zeros((P * S, batch.envs[0].observation_space.shape[0]))
         for i in np.flatnonzero(alive):
             o, r, term, trunc, _ = sims[i].step(a[i])

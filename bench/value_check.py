@@ -18,6 +18,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
 import evaluate  # noqa: E402
+import mcts  # noqa: E402
 import train  # noqa: E402
 
 
@@ -47,11 +48,8 @@ def main():
     pl = cfg.planner
     cand, _ = model.sample(node, args.candidates, 1, u, pl.sample_temperature, pl.sample_top)
     stacks = torch.cat([codes[:, c : c + 1], cand], 1)  # (P, 1 + S, D): the real one first
-    GL = model.current_return(node, stacks)
     uo = torch.rand(P, stacks.shape[1], N, D, generator=g)
-    out = model.sample_outcomes(node, stacks, N, uo, pl.sample_temperature, pl.sample_top)
-    G_next, _ = model.decode_next(node, stacks, out)
-    score = (GL.unsqueeze(-1) + pl.gamma**pl.macro_len * G_next).mean(-1)  # (P, 1 + S)
+    score = mcts.score_candidates(model, node, stacks, uo, pl)[0]  # (P, 1 + S)
     real_G = torch.from_numpy(env[:, c, 0])
     r = np.corrcoef(score[:, 0].numpy(), real_G.numpy())[0, 1]
     rank = (score[:, 1:] > score[:, :1]).float().mean().item()
