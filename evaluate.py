@@ -284,13 +284,16 @@ def evaluate(
         )
     if len(labels) > 1:
         results["paired"] = paired_differences(name, slots, results, labels)
-    default_out = Path(run_dir) / "eval"
-    if compare:
-        default_out = default_out / ("compare__" + "__".join(labels).replace("=", "-"))
-    if settings.seed:  # another episode set: never overwrite the results of seed 0
-        default_out = default_out / f"seed{settings.seed}"
-    write_results(results, Path(out_dir or default_out))
+    sub = "compare__" + "__".join(labels).replace("=", "-") if compare else ""
+    write_results(results, Path(out_dir or results_dir(run_dir, settings, sub)))
     return results
+
+
+def results_dir(run_dir, settings: EvalSettings, sub: str = "") -> Path:
+    """``<run>/eval[/sub]``, in ``seed<N>/`` for another episode set (``--eval.seed N``), so
+    that it never overwrites the results of seed 0."""
+    out = Path(run_dir) / "eval" / sub
+    return out / f"seed{settings.seed}" if settings.seed else out
 
 
 def cached_result(run_dir, key: dict, planner: mcts.PlannerConfig) -> dict | None:
@@ -428,7 +431,7 @@ def main(cfg: EvalConfig) -> dict:
         both = {**res, "settings": {a: res["settings"][next(iter(res["settings"]))],
                                     b: other["settings"]["default"]}}  # fmt: skip
         both["paired"] = paired_differences(res["env"], res["slots"], both, [a, b])
-        write_results(both, Path(cfg.checkpoint) / "eval" / f"against__{b}")
+        write_results(both, results_dir(cfg.checkpoint, cfg.eval, f"against__{b}"))
         res = both
     return res
 
