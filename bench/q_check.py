@@ -1,6 +1,6 @@
 """Does the planner's score pick better macro-actions? Checked against the simulator (not a test).
 
-    python bench/q_check.py --checkpoint runs/<run> [--states 48] [--horizon 150]
+    python bench/q_check.py --checkpoint runs/<run> [--episodes 24] [--horizon 150]
 
 The H = 0 agent drives R episodes; at a few times it pauses and, for every paused state, the
 prior's greedy stack and ``--candidates`` sampled stacks are scored exactly as
