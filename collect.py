@@ -12,9 +12,12 @@ Two steps:
    parallel (one batched policy call for all envs) and writes a local Minari dataset under
    ``data/``:
    * ``medium``: the snapshot whose return is closest to one third of the expert return;
-   * ``medium-replay``: every snapshot up to the medium one, each for as many steps as it
-     trained for (the replay buffer the medium policy saw);
-   * ``medium-expert``: ``medium`` plus as much data from the best snapshot.
+   * ``medium-replay``: every snapshot up to the medium one, an equal share of steps each
+     (the sequence of policies whose data the medium policy's replay buffer held);
+   * ``medium-expert``: half ``medium``, half the best snapshot.
+
+   Every pooled dataset holds ``--size`` transitions (default 1M, D4RL's scale), a third per
+   regime; ``--size 100000`` makes a small one (its own dataset id, ``...-100k-v0``).
 
 Shapes: ``R`` parallel envs, ``obs_dim``, ``act_dim``.
 """
@@ -53,10 +56,8 @@ class CollectConfig:
     """SAC environment steps per training regime (--retrain)."""
     snapshot_every: int = 10_000
     """Keep an actor snapshot every this many steps per regime (--retrain)."""
-    episodes_per_regime: int = 100
-    """Episodes per regime in the medium and expert parts (each up to 1000 steps)."""
-    replay_steps_per_snapshot: int = 0
-    """Steps per regime rolled out per snapshot for medium-replay; 0 = snapshot_every."""
+    size: int = 1_000_000
+    """Transitions per pooled dataset, split evenly over the regimes (D4RL: about 1M)."""
     num_envs: int = 32
     """Parallel envs during rollout."""
     eval_episodes: int = 5
@@ -279,25 +280,31 @@ def build_datasets(cfg: CollectConfig) -> dict:
         f"{cfg.env}: medium = {medium} ({scores[medium]['mean']:.1f}), "
         f"expert = {expert} ({scores[expert]['mean']:.1f})"
     )
+    if cfg.size < 2 * len(spec.train_regimes):
+        raise ValueError(f"--size {cfg.size} is too small: give at least 1000 transitions")
     regimes, n = spec.train_regimes, cfg.num_envs
+    per_regime = cfg.size // len(regimes)
 
-    def episodes_of(snapshot: str, seed: int) -> list[data.Episode]:
+    def episodes_of(snapshot: str, steps: int, seed: int) -> list[data.Episode]:
         actor = load_actor(pdir / f"{snapshot}.pt")
-        return rollout(cfg.env, [actor], regimes, None, cfg.episodes_per_regime, n, seed, snapshot)
+        return rollout(cfg.env, [actor], regimes, steps, None, n, seed, snapshot)
 
     parts = {}
-    if {"medium", "medium-expert"} & set(wanted):
-        parts["medium"] = episodes_of(medium, cfg.seed)
+    if "medium" in wanted:
+        parts["medium"] = episodes_of(medium, per_regime, cfg.seed)
     if "medium-expert" in wanted:
-        parts["medium-expert"] = parts["medium"] + episodes_of(expert, cfg.seed + 1)
+        half = per_regime // 2
+        parts["medium-expert"] = episodes_of(medium, half, cfg.seed) + episodes_of(
+            expert, per_regime - half, cfg.seed + 1
+        )
     if "medium-replay" in wanted:
         # NOTE(deviation): D4RL's medium-replay is the SAC replay buffer itself. We keep only
         # actor snapshots (small enough to commit), so we roll out every snapshot up to the
-        # medium one for as many steps as it was trained (stochastic actions, like the online
+        # medium one for an equal share of the steps (stochastic actions, like the online
         # data): the same sequence of policies, not the same transitions.
         upto = names[: names.index(medium) + 1]
         actors = [load_actor(pdir / f"{s}.pt") for s in upto]
-        steps = cfg.replay_steps_per_snapshot or cfg.snapshot_every
+        steps = max(1, per_regime // len(upto))
         parts["medium-replay"] = rollout(
             cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay"
         )
@@ -306,7 +313,7 @@ def build_datasets(cfg: CollectConfig) -> dict:
     for d in wanted:
         eps = parts[d]
         path = data.write_minari(
-            data.local_id(cfg.env, d),
+            data.local_id(cfg.env, d, cfg.size),
             eps,
             cfg.data_dir,
             algorithm_name="SAC snapshots",
@@ -320,10 +327,14 @@ def build_datasets(cfg: CollectConfig) -> dict:
 
 
 def dataset_report(name: str, episodes: list[data.Episode], command: str) -> dict:
+    """Per regime: episodes, transitions, and the normalized return of the whole episodes
+    (an episode cut short by ``--size`` would understate its policy's return)."""
     out = {"command": command, "regimes": {}}
+    T = envs.get_spec(name).max_steps
     for r in sorted({ep.regime for ep in episodes}):
         eps = [ep for ep in episodes if ep.regime == r]
-        score = envs.normalized_score(name, [ep.rewards.sum() for ep in eps])
+        whole = [ep for ep in eps if ep.terminations[-1] or len(ep) == T] or eps
+        score = envs.normalized_score(name, [ep.rewards.sum() for ep in whole])
         out["regimes"][str(r)] = {
             "episodes": len(eps),
             "transitions": int(sum(len(ep) for ep in eps)),

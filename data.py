@@ -9,8 +9,12 @@ Sec. 3.1 "Tokens and masking".
   truncations); ``macro_returns``: ``G^(L)_t = sum_{i<L} gamma^i r_{t+i}``.
 * A macro token at primitive time t is ``x_t = [G_t, G^(L)_t, o_t, m_t]`` with
   ``m_t = (a_t, ..., a_{t+L-1})``, feature size ``F = 2 + obs_dim + L * act_dim``. Tokens may
-  start at any primitive offset. Past the episode end a token is padding (final observation,
-  zero actions, zero returns); before the episode start it is a left pad.
+  start at any primitive offset. Past the episode end a token is ``[0, 0, o_T, 0]`` (final
+  observation, zero actions, zero returns); before the episode start it is a left pad.
+* Terminations are absorbing (DESIGN.md "Terminations are absorbing"): after a termination
+  (a fall) the token past the end is a real training target, the absorbing token with
+  ``G = G^(L) = 0``; after a truncation (a time limit) it is padding, excluded from the losses,
+  since the future there is unknown, not zero.
 * ``ChunkSampler``: chunks of ``T = c + 2`` tokens (c context, current, next) at times
   ``t + (j - c) L``, normalized, with the pad and loss masks.
 
@@ -282,20 +286,34 @@ def write_minari(dataset_id: str, episodes: list[Episode], data_dir: str | Path,
     return final
 
 
-def local_id(env: str, dataset: str) -> str:
-    """Id of the datasets ``collect.py`` writes, e.g. ``itap/hopper/medium-v0``."""
-    return f"itap/{env}/{dataset}-v0"
+DEFAULT_SIZE = 1_000_000  # transitions per pooled dataset of ours (D4RL's scale)
 
 
-def load_dataset(dataset: str, env: str, data_dir: str | Path = "data") -> list[Episode]:
-    """``medium`` etc. (ours), a Minari id under ``data_dir``, or a ``.hdf5``/``.pkl`` path."""
+def size_tag(size: int) -> str:
+    """1_000_000 -> ``1M``, 100_000 -> ``100k``, 12345 -> ``12345``."""
+    for unit, tag in ((1_000_000, "M"), (1000, "k")):
+        if size % unit == 0:
+            return f"{size // unit}{tag}"
+    return str(size)
+
+
+def local_id(env: str, dataset: str, size: int = DEFAULT_SIZE) -> str:
+    """Id of the datasets ``collect.py`` writes, e.g. ``itap/hopper/medium-1M-v0``."""
+    return f"itap/{env}/{dataset}-{size_tag(size)}-v0"
+
+
+def load_dataset(
+    dataset: str, env: str, data_dir: str | Path = "data", size: int = DEFAULT_SIZE
+) -> list[Episode]:
+    """``medium`` etc. (ours, of ``size`` transitions), a Minari id under ``data_dir``, or a
+    ``.hdf5``/``.pkl`` path."""
     suffix = Path(dataset).suffix.lower()
     if suffix in (".hdf5", ".h5"):
         return load_hdf5(dataset)
     if suffix in (".pkl", ".pickle"):
         return load_pickle(dataset)
     if "/" not in dataset:
-        dataset = local_id(env, dataset)
+        dataset = local_id(env, dataset, size)
     return load_minari(dataset, data_dir)
 
 
@@ -323,10 +341,11 @@ class TokenTable:
     """All episodes flattened so that any token of any episode is one numpy gather.
 
     Per episode e of length T_e it stores T_e + 1 rows of (G, G^(L), o) and T_e + L rows of
-    actions (the last L zero), so a token at time t >= T_e is the end padding.
+    actions (the last L zero), so a token at time t >= T_e is ``[0, 0, o_T, 0]``: the absorbing
+    token when the episode terminated (and ``absorbing``), end padding when it was truncated.
     """
 
-    def __init__(self, episodes: list[Episode], L: int, gamma: float):
+    def __init__(self, episodes: list[Episode], L: int, gamma: float, absorbing: bool = True):
         self.L = L
         self.obs_dim = episodes[0].observations.shape[-1]
         self.act_dim = episodes[0].actions.shape[-1]
@@ -339,13 +358,15 @@ class TokenTable:
         zeros = np.zeros((L, self.act_dim), np.float32)
         self.act = np.concatenate([np.concatenate([ep.actions, zeros]) for ep in episodes])
         self.regime = np.array([ep.regime for ep in episodes])
+        self.absorbing = np.array([absorbing and bool(ep.terminations[-1]) for ep in episodes])
         self.feat = 2 + self.obs_dim + L * self.act_dim
 
     def tokens(self, ep: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tokens at episode ``ep`` and primitive time ``t`` (same shape S, t may be < 0 or
         past the end) -> (tokens ``(*S, F)`` in env units, real ``(*S,)`` bool).
 
-        ``real`` is False for left pads (t < 0, all-zero token) and end padding (t >= T_e).
+        ``real`` is False for left pads (t < 0, all-zero token) and for end padding (t >= T_e
+        of a truncated episode); the absorbing tokens after a termination are real.
         """
         T_e = self.lengths[ep]
         tc = np.clip(t, 0, T_e)
@@ -357,7 +378,7 @@ class TokenTable:
         a_idx = self.act0[ep][..., None] + tc[..., None] + np.arange(self.L)
         out[..., OBS_START + self.obs_dim :] = self.act[a_idx].reshape(*t.shape, -1)
         out[t < 0] = 0.0
-        return out, (t >= 0) & (t < T_e)
+        return out, (t >= 0) & ((t < T_e) | self.absorbing[ep])
 
 
 # --------------------------------------------------------------------------- normalizer
@@ -444,8 +465,10 @@ class ChunkSampler:
     """Random chunks ``(x_{t-cL}, ..., x_{t-L}, x_t, x_{t+L})`` of ``T = c + 2`` tokens.
 
     The current token's time ``t`` is uniform over all primitive steps of all episodes (so
-    tokens start at any offset, not only multiples of L); context before the episode start is
-    left-padded, the next token past the end is end padding.
+    tokens start at any offset, not only multiples of L) and, for terminated episodes, the
+    absorbing step ``t = T_e`` too, so the models also learn that the end is followed by the
+    end; context before the episode start is left-padded, and a next token past the end is
+    the absorbing token (termination) or end padding (truncation).
     """
 
     def __init__(
@@ -455,13 +478,14 @@ class ChunkSampler:
         c: int,
         gamma: float,
         normalizer: Normalizer | None = None,
+        absorbing: bool = True,
     ):
-        self.table = TokenTable(episodes, L, gamma)
+        self.table = TokenTable(episodes, L, gamma, absorbing)
         self.c, self.L = c, L
         self.normalizer = normalizer or Normalizer.fit(self.table)
-        lengths = self.table.lengths
-        self.ep_of_step = np.repeat(np.arange(len(lengths)), lengths)
-        self.t_of_step = np.concatenate([np.arange(n) for n in lengths])
+        steps = self.table.lengths + self.table.absorbing  # + the absorbing step t = T_e
+        self.ep_of_step = np.repeat(np.arange(len(steps)), steps)
+        self.t_of_step = np.concatenate([np.arange(n) for n in steps])
 
     def __len__(self) -> int:
         return len(self.ep_of_step)

@@ -29,26 +29,10 @@ import torch
 import tyro
 from tqdm import tqdm
 
-import data
+import config
 import envs
 import mcts
-import prior
-import rqvae
-
-
-@dataclass
-class EvalSettings:
-    regimes: tuple[str, ...] = ()
-    """Force regimes to evaluate; empty = the training regimes and the largest held-out one."""
-    heldout: bool = False
-    """Also evaluate every held-out regime."""
-    episodes: int = 5
-    """Episodes per regime (per seed)."""
-    seed: int = 0
-    max_steps: int = 0
-    """Cut episodes at this many steps (0 = the env's horizon)."""
-    replan_every: int = 0
-    """Primitive steps executed per decision (0 = L, the whole macro-action)."""
+from config import EvalSettings
 
 
 @dataclass
@@ -67,6 +51,8 @@ class EvalConfig:
     """Where to write results (default: <checkpoint>/eval)."""
     threads: int = 0
     """torch CPU threads (0 = torch's default; 1 when another job shares the cores)."""
+    device: str = "auto"
+    """auto (cuda if available, else cpu) | cpu | cuda: where the models plan."""
 
 
 def default_regimes(name: str, settings: EvalSettings) -> list[float]:
@@ -80,34 +66,45 @@ def default_regimes(name: str, settings: EvalSettings) -> list[float]:
     return regimes
 
 
-def load_run(run_dir: str | Path, device: str = "cpu"):
-    """-> (LatentModel, Normalizer, saved train config dict) from a train.py run directory."""
-    run = Path(run_dir)
-    for f in ("config.json", "rqvae.pt", "prior.pt"):
-        if not (run / f).is_file():
-            raise FileNotFoundError(f"{run / f} is missing; is {run} a finished train.py run?")
-    cfg = json.loads((run / "config.json").read_text())
-    rq_ck = torch.load(run / "rqvae.pt", map_location=device, weights_only=True)
-    pr_ck = torch.load(run / "prior.pt", map_location=device, weights_only=True)
-    for name, ck in (("rqvae.pt", rq_ck), ("prior.pt", pr_ck)):
-        if not ck.get("done"):
-            raise ValueError(
-                f"{run / name} is a partial checkpoint; finish it with "
-                f"`python train.py --resume {run}`"
-            )
-    rq = rqvae.RQVAE.from_checkpoint(rq_ck["model"]).to(device)
-    pr = prior.Prior.from_checkpoint(pr_ck["model"]).to(device)
-    norm = data.Normalizer.from_state_dict(rq_ck["normalizer"])
-    return prior.LatentModel(rq, pr), norm, cfg
+@dataclass
+class History:
+    """The real step logs of R episodes: obs ``(R, T+1, o)``, actions ``(R, T+L, a)``,
+    rewards ``(R, T+L)`` (L spare columns, so the last macro-action always fits)."""
+
+    obs: np.ndarray
+    act: np.ndarray
+    rew: np.ndarray
+
+    @classmethod
+    def start(cls, batch: envs.EnvBatch, seeds, T: int, L: int) -> History:
+        R, spec = batch.num, envs.get_spec(batch.name)
+        h = cls(
+            np.zeros((R, T + 1, spec.obs_dim), np.float32),
+            np.zeros((R, T + L, spec.act_dim), np.float32),
+            np.zeros((R, T + L)),
+        )
+        h.obs[:, 0] = batch.reset(seeds)
+        return h
+
+    def step(self, batch: envs.EnvBatch, live, action, t: int):
+        """Step the live slots with ``action`` ``(len(live), act_dim)`` and log step t.
+        -> the slots that were running, the slots that terminated ``(R,)`` bool."""
+        a = np.zeros((batch.num, self.act.shape[-1]))
+        a[live] = action
+        running = ~batch.done
+        o, r, term, _ = batch.step(a)
+        self.act[running, t], self.rew[running, t] = a[running], r[running]
+        self.obs[:, t + 1] = o
+        return running, term
 
 
-def context_tokens(obs_hist, act_hist, rew_hist, t: int, L: int, c: int, gamma: float):
-    """Context tokens at times ``t - cL .. t - L`` from step logs of R episodes.
-
-    obs_hist ``(R, T+1, o)``, act_hist ``(R, T, a)``, rew_hist ``(R, T)`` -> tokens in env
-    units ``(R, c, F)`` (G = 0: it is masked anyway) and pad ``(R, c)``."""
-    R, _, o = obs_hist.shape
-    a = act_hist.shape[-1]
+def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float):
+    """Context tokens at times ``t - cL .. t - L`` of the episodes ``live`` -> tokens in env
+    units ``(R, c, F)`` (G = 0: it is masked anyway) and pad ``(R, c)`` (times before the
+    episode start), laid out as ``data.ChunkSampler`` lays out a chunk's context."""
+    obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
+    R, _, o = obs.shape
+    a = act.shape[-1]
     tokens = np.zeros((R, c, 2 + o + L * a), np.float32)
     pad = np.ones((R, c), dtype=bool)
     disc = gamma ** np.arange(L)
@@ -116,81 +113,82 @@ def context_tokens(obs_hist, act_hist, rew_hist, t: int, L: int, c: int, gamma: 
         if s < 0:
             continue
         pad[:, j] = False
-        tokens[:, j, 1] = rew_hist[:, s : s + L] @ disc
-        tokens[:, j, 2 : 2 + o] = obs_hist[:, s]
-        tokens[:, j, 2 + o :] = act_hist[:, s : s + L].reshape(R, -1)
+        tokens[:, j, 1] = rew[:, s : s + L] @ disc
+        tokens[:, j, 2 : 2 + o] = obs[:, s]
+        tokens[:, j, 2 + o :] = act[:, s : s + L].reshape(R, -1)
     return tokens, pad
 
 
-def step_logged(batch: envs.EnvBatch, live, action, t: int, obs_hist, act_hist, rew_hist):
-    """Step the live slots with ``action`` ``(len(live), act_dim)`` and log step t in place.
-    -> the slots that were running."""
-    a = np.zeros((batch.num, act_hist.shape[-1]))
-    a[live] = action
-    running = ~batch.done
-    o, r, _, _ = batch.step(a)
-    act_hist[running, t], rew_hist[running, t] = a[running], r[running]
-    obs_hist[:, t + 1] = o
-    return running
+@dataclass
+class Decision:
+    """What one decision saw and chose: the node inputs (device tensors) and the plan."""
+
+    obs: torch.Tensor  # (R, obs_dim) env units
+    codes: torch.Tensor  # (R, c, D) context code stacks
+    pad: torch.Tensor  # (R, c)
+    plan: mcts.Plan
+
+
+@torch.no_grad()
+def decide(run: config.Run, hist: History, live, t: int, planner, generators) -> Decision:
+    """The agent's decision step (Sec. 3.3): encode the last c real macro tokens of the
+    episodes ``live`` to context codes, plan from the current observation, and return the
+    chosen stack with its decoded macro-action (``plan.actions`` ``(R, L, act_dim)``)."""
+    rq, cfg = run.model.rq, run.cfg
+    dev = rq.codebook.device
+    tok, pad = context_tokens(hist, live, t, cfg.macro_len, cfg.context_len, cfg.gamma)
+    tok = run.norm.normalize(tok)
+    tok[pad] = 0.0
+    pad = torch.from_numpy(pad).to(dev)
+    codes = rq.encode(torch.from_numpy(tok).to(dev), pad)
+    obs = torch.from_numpy(hist.obs[live, t]).to(dev)
+    return Decision(obs, codes, pad, mcts.plan(run.model, obs, codes, pad, planner, generators))
 
 
 @torch.no_grad()
 def run_episodes(
-    model: prior.LatentModel,
-    norm: data.Normalizer,
-    name: str,
+    run: config.Run,
     regimes,
     seeds,
     planner: mcts.PlannerConfig,
-    pomdp: bool = False,
     max_steps: int = 0,
     replan_every: int = 0,
-    gamma: float = 0.99,
     desc: str = "episodes",
 ) -> dict:
-    """One episode per (regime, seed) slot, all at once. -> returns, lengths, decision times."""
-    rq = model.rq
-    L, c, dev = rq.cfg.macro_len, rq.cfg.context_len, rq.codebook.device
-    spec = envs.get_spec(name)
-    T = max_steps or spec.max_steps
+    """One episode per (regime, seed) slot, all at once.
+    -> returns, lengths, falls (terminated episodes), decision times."""
+    cfg = run.cfg
+    L, name = cfg.macro_len, cfg.env
+    T = max_steps or envs.get_spec(name).max_steps
     every = replan_every or L
     if not 1 <= every <= L:
         raise ValueError(f"--replan-every must be in 1..{L} (the macro length), got {every}")
-    batch = envs.EnvBatch(name, regimes, pomdp)
-    envs.check_obs_dim(name, rq.cfg.obs_dim, "the checkpoint")
-    R = batch.num
-    obs_hist = np.zeros((R, T + 1, spec.obs_dim), np.float32)
-    act_hist = np.zeros((R, T + L, spec.act_dim), np.float32)
-    rew_hist = np.zeros((R, T + L))
-    obs_hist[:, 0] = batch.reset(seeds)
+    envs.check_obs_dim(name, cfg.rqvae.obs_dim, "the checkpoint")
+    batch = envs.EnvBatch(name, regimes, cfg.pomdp)
+    hist = History.start(batch, seeds, T, L)
     gens = [torch.Generator().manual_seed(int(s) * 7919 + 17) for s in seeds]
-    length = np.zeros(R, dtype=int)
+    length = np.zeros(batch.num, dtype=int)
+    fell = np.zeros(batch.num, dtype=bool)
     times, t = [], 0
     bar = tqdm(total=T, desc=desc, unit="step", leave=False)
     while t < T and not batch.done.all():
         live = np.flatnonzero(~batch.done)
-        tok, pad = context_tokens(obs_hist[live], act_hist[live], rew_hist[live], t, L, c, gamma)
-        tok = norm.normalize(tok)
-        tok[pad] = 0.0
         t0 = time.perf_counter()
-        codes = rq.encode(torch.from_numpy(tok).to(dev), torch.from_numpy(pad).to(dev))
-        obs = torch.from_numpy(obs_hist[live, t]).to(dev)
-        out = mcts.plan(
-            model, obs, codes, torch.from_numpy(pad).to(dev), planner, [gens[i] for i in live]
-        )
-        actions = out.actions.cpu().numpy()  # (R_live, L, act_dim)
+        plan = decide(run, hist, live, t, planner, [gens[i] for i in live]).plan
+        actions = plan.actions.cpu().numpy()  # (R_live, L, act_dim)
         times.append((time.perf_counter() - t0, len(live)))
         for j in range(min(every, T - t)):
-            running = step_logged(batch, live, actions[:, j], t, obs_hist, act_hist, rew_hist)
+            running, term = hist.step(batch, live, actions[:, j], t)
             length[running] += 1
+            fell |= term
             t += 1
             if batch.done.all():
                 break
         bar.update(min(every, T - bar.n))
     bar.close()
     batch.close()
-    returns = rew_hist[:, :T].sum(1)
-    return {"returns": returns, "lengths": length, "decision_seconds": times}
+    returns = hist.rew[:, :T].sum(1)
+    return {"returns": returns, "lengths": length, "falls": fell, "decision_seconds": times}
 
 
 def summarize(name: str, regimes, returns) -> dict:
@@ -219,6 +217,8 @@ def apply_overrides(cfg: mcts.PlannerConfig, text: str) -> mcts.PlannerConfig:
         if key not in {f.name for f in dataclasses.fields(cfg)}:
             names = ", ".join(f.name for f in dataclasses.fields(cfg))
             raise ValueError(f"unknown planner setting {key!r} in --compare; choose from {names}")
+        if key in ("macro_len", "gamma"):
+            raise ValueError(f"--compare {key}=...: {key} comes from the checkpoint")
         kind = type(getattr(cfg, key))
         changes[key] = tuple(float(v) for v in value.split("/")) if kind is tuple else kind(value)
     return dataclasses.replace(cfg, **changes)
@@ -234,9 +234,14 @@ def evaluate(
 ) -> dict:
     """Evaluate a run on ``settings``; with ``compare``, several planner settings on the same
     episodes (same env seeds and planner seeds) and their paired differences."""
-    model, norm, cfg = load_run(run_dir, device)
-    name, pomdp = cfg["env"], cfg["pomdp"]
-    base = planner or saved_planner(cfg)
+    run = config.load_run(run_dir, device)
+    name = run.cfg.env
+    base = planner or run.cfg.planner
+    if (base.macro_len, base.gamma) != (run.cfg.macro_len, run.cfg.gamma):
+        raise ValueError(
+            f"planner macro_len={base.macro_len}, gamma={base.gamma} contradict the checkpoint "
+            f"(L={run.cfg.macro_len}, gamma={run.cfg.gamma}); they come from the run"
+        )
     regimes = default_regimes(name, settings)
     slots = [r for r in regimes for _ in range(settings.episodes)]
     seeds = [settings.seed * 100_003 + i for i in range(len(slots))]
@@ -254,17 +259,7 @@ def evaluate(
             continue
         t0 = time.time()
         ep = run_episodes(
-            model,
-            norm,
-            name,
-            slots,
-            seeds,
-            pcfg,
-            pomdp,
-            settings.max_steps,
-            settings.replan_every,
-            cfg["gamma"],
-            desc=label,
+            run, slots, seeds, pcfg, settings.max_steps, settings.replan_every, desc=label
         )
         res = summarize(name, slots, ep["returns"])
         dt = np.array(ep["decision_seconds"])
@@ -273,12 +268,16 @@ def evaluate(
             wall_seconds=time.time() - t0,
             returns=ep["returns"].tolist(),
             lengths=ep["lengths"].tolist(),
+            falls=ep["falls"].tolist(),
+            mean_length=float(ep["lengths"].mean()),
+            fall_rate=float(ep["falls"].mean()),
             seconds_per_decision_call=float(dt[:, 0].mean()) if len(dt) else 0.0,
             mean_batch=float(dt[:, 1].mean()) if len(dt) else 0.0,
         )
         results["settings"][label] = res
         print(
-            f"[{label}] mean normalized score {res['mean']:.1f} "
+            f"[{label}] mean normalized score {res['mean']:.1f}, "
+            f"{100 * res['fall_rate']:.0f} % fell, {res['mean_length']:.0f} steps on average "
             f"({res['wall_seconds'] / 60:.1f} min, {res['seconds_per_decision_call']:.3f} s "
             f"per batched decision of ~{res['mean_batch']:.0f} episodes)"
         )
@@ -345,6 +344,13 @@ def markdown(results: dict) -> str:
     lines.append(
         "| mean | " + " | ".join(f"{results['settings'][k]['mean']:.1f}" for k in labels) + " |"
     )
+    if all("mean_length" in results["settings"][k] for k in labels):
+        cells = [
+            f"{results['settings'][k]['mean_length']:.0f} "
+            f"({100 * results['settings'][k]['fall_rate']:.0f} % fall)"
+            for k in labels
+        ]
+        lines.append("| steps per episode | " + " | ".join(cells) + " |")
     for k, v in results.get("paired", {}).items():
         lines.append(f"\npaired difference {k}: {v['mean']:.1f} ± {v['se']:.1f} (SE)")
     return "\n".join(lines)
@@ -391,31 +397,19 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def saved_eval(cfg: dict) -> EvalSettings:
-    return EvalSettings(**{**cfg["eval"], "regimes": tuple(cfg["eval"]["regimes"])})
-
-
-def saved_planner(cfg: dict) -> mcts.PlannerConfig:
-    p = dict(cfg["planner"])
-    p["sample_temperature"], p["sample_top"] = (
-        tuple(p["sample_temperature"]),
-        tuple(p["sample_top"]),
-    )
-    return mcts.PlannerConfig(**p)
-
-
 def cli(argv=None) -> EvalConfig:
     """Two passes: ``--checkpoint`` first, so that the run's own planner is the default."""
     import argparse
 
+    argv = sys.argv[1:] if argv is None else argv
+    config.reject_derived(argv, {f"planner.{k}": "the checkpoint" for k in ("macro-len", "gamma")})
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--checkpoint", default="")
     known, _ = pre.parse_known_args(argv)
     default = EvalConfig(checkpoint=known.checkpoint)
-    if known.checkpoint and (Path(known.checkpoint) / "config.json").is_file():
-        saved = json.loads((Path(known.checkpoint) / "config.json").read_text())
-        default.planner = saved_planner(saved)
-        default.eval = saved_eval(saved)
+    if known.checkpoint:
+        saved = config.load_config(known.checkpoint)
+        default.planner, default.eval = saved.planner, saved.eval
     return tyro.cli(EvalConfig, default=default, args=argv)
 
 
@@ -424,9 +418,10 @@ def main(cfg: EvalConfig) -> dict:
         raise ValueError("pass --checkpoint runs/<run> (a directory written by train.py)")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    res = evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None)
+    dev = config.device_of(cfg.device)
+    res = evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None, dev)
     if cfg.against:
-        other = evaluate(cfg.against, cfg.eval)  # its own planner, the same episodes
+        other = evaluate(cfg.against, cfg.eval, device=dev)  # its own planner, same episodes
         a, b = Path(cfg.checkpoint).name, Path(cfg.against).name
         both = {**res, "settings": {a: res["settings"][next(iter(res["settings"]))],
                                     b: other["settings"]["default"]}}  # fmt: skip

@@ -59,7 +59,14 @@ class PlannerConfig:
     """Smallest Q span of the per-tree min-max normalization, in return units (0 = pure
     min-max). With a span floor, value differences far below the return scale cannot
     outvote the prior."""
+    value: str = "full"
+    """How a candidate is scored: full (``G^(L) + gamma^L G(next)``) | gl-only (``G^(L)``,
+    no next-token value) | blind (the full scores shuffled among each node's candidates
+    before keep and backup: an ablation that leaves the tree's shape, prior and visit
+    machinery intact but removes what the value says)."""
 
+
+VALUE_MODES = ("full", "gl-only", "blind")
 
 PLANNER_PRESETS = {
     "paper": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
@@ -168,19 +175,39 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
         node, stacks, u.shape[2], u, cfg.sample_temperature, cfg.sample_top
     )
     G_next, obs_next = model.decode_next(node, stacks, outcomes)
+    if cfg.value == "gl-only":
+        return GL, GL, G_next, obs_next
     # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
     # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
     score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)
     return score, GL, G_next, obs_next
 
 
+def shuffle_within(x: torch.Tensor, ok: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """Permute the entries of each row of x ``(P, S)`` among that row's ``ok`` positions, by
+    the random ``keys`` ``(P, S)``; entries at other positions stay. (``value=blind``.)"""
+    slots = torch.sort((~ok).float(), dim=1, stable=True).indices  # ok positions first
+    drawn = torch.sort(torch.where(ok, keys, torch.full_like(keys, 2.0)), dim=1).indices
+    return x.scatter(1, slots, x.gather(1, drawn))
+
+
 def expand_level(
-    model, cfg: PlannerConfig, obs, ctx, pad, parent_ok, n_coarse, n_complete, generators
+    model,
+    cfg: PlannerConfig,
+    obs,
+    ctx,
+    pad,
+    parent_ok,
+    n_coarse,
+    n_complete,
+    generators,
+    shuffle_generators=None,
 ):
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``.
-    Each stage is one model call over all ``P = R * W`` nodes. Returns per kept child slot
+    Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
+    per root, for ``value=blind`` only). Returns per kept child slot
     ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
     children's obs, ctx, pad.
     """
@@ -196,6 +223,9 @@ def expand_level(
     # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
     u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
     score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
+    if cfg.value == "blind":  # a candidate's (G^(L), score) pair goes to a random sibling
+        keys = uniforms(shuffle_generators, (W, S)).reshape(P, S).to(dev)
+        score, GL = shuffle_within(score, ok, keys), shuffle_within(GL, ok, keys)
     child_obs = obs_next.mean(2)  # (P, S, obs_dim)
     # keep the top max(1, ceil(kappa * distinct)) of each node, best first
     K = keep_count(S, cfg.keep_frac)
@@ -254,13 +284,18 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
     ``torch.Generator`` per root. Level 1 proposes M x J stacks per root, levels 2..H
     propose B per node; every candidate is scored over N outcomes and the top kappa kept.
     """
+    if cfg.value not in VALUE_MODES:
+        raise ValueError(f"unknown planner value {cfg.value!r}; choose one of {VALUE_MODES}")
     R, c, D = ctx.shape
     levels = []
     o, cx, pd = obs.unsqueeze(1), ctx.unsqueeze(1), pad.unsqueeze(1)
     ok = torch.ones(R, 1, dtype=torch.bool)
+    # value=blind draws its permutations from streams of their own, so the candidates it
+    # proposes are those of the full planner wherever the kept sets agree
+    shuffle = [torch.Generator().manual_seed(g.initial_seed() + 1) for g in generators]
     for h in range(1, cfg.tree_depth + 1):
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
-        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators)
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle)
         levels.append(lv)
         o, cx, pd, ok = lv["obs"], lv["ctx"], lv["pad"], torch.from_numpy(lv["valid"])
     # flatten the levels: root, level 1, level 2, ...

@@ -354,9 +354,23 @@ class LatentModel:
         return self.rq.fields(x.reshape(P, S, s, -1))
 
     @torch.no_grad()
+    def decode_current(self, node, stacks) -> dict:
+        """The current token decoded for candidate stacks ``(P, S, D)``: ``GL`` and ``G``
+        ``(P, S)``, ``actions`` ``(P, S, L, act_dim)`` clipped to [-1, 1], ``obs``."""
+        f = self._decode(node, stacks.unsqueeze(2))
+        out = {k: v[:, :, 0] for k, v in f.items()}
+        out["actions"] = out["actions"].clamp(-1.0, 1.0)
+        return out
+
+    @torch.no_grad()
+    def log_prob(self, node, stacks):
+        """Untempered prior log-probability ``(P, S)`` of candidate stacks ``(P, S, D)``."""
+        return self.prior.log_prob_from(node["h"], stacks)
+
+    @torch.no_grad()
     def current_return(self, node, stacks):
         """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``."""
-        return self._decode(node, stacks.unsqueeze(2))["GL"][..., 0]
+        return self.decode_current(node, stacks)["GL"]
 
     @torch.no_grad()
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
@@ -380,4 +394,4 @@ class LatentModel:
     @torch.no_grad()
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``, clipped to [-1, 1]."""
-        return self._decode(node, stack[:, None, None])["actions"][:, 0, 0].clamp(-1.0, 1.0)
+        return self.decode_current(node, stack[:, None])["actions"][:, 0]

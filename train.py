@@ -21,7 +21,6 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,108 +28,12 @@ import torch
 import tyro
 from tqdm import tqdm
 
+import config
 import data
-import envs
 import evaluate
-import mcts
 import prior
 import rqvae
-
-
-@dataclass
-class StageConfig:
-    steps: int = 6000
-    """Optimizer steps."""
-    batch_size: int = 256
-    lr: float = 3e-4
-    """Peak learning rate (linear warm-up, cosine decay to 10 %)."""
-    warmup: int = 200
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-
-
-@dataclass
-class TrainConfig:
-    env: str = "hopper"
-    """hopper | walker2d | pen | door | hammer | relocate."""
-    dataset: str = "medium"
-    """medium | medium-replay | medium-expert (pooled, built by collect.py if missing),
-    a Minari id under --data-dir, or a path to a D4RL .hdf5 / 1R2R .pkl file."""
-    preset: str = "cpu"
-    """paper (the App. table, for a GPU) | cpu (2 cores, about an hour) | tiny (tests)."""
-    exp_name: str = "itap"
-    seed: int = 0
-    seeds: int = 1
-    """Train and evaluate this many seeds (seed, seed+1, ...) and aggregate (paper: 3)."""
-    pomdp: bool = False
-    """Mask the Adroit observations (App. "Adroit as a POMDP") in the data and the env."""
-    macro_len: int = 3
-    """L (paper: 3)."""
-    context_len: int = 6
-    """c (paper: 6); changing it trains a new model."""
-    gamma: float = 0.99
-    val_frac: float = 0.05
-    """Episodes held out for validation losses."""
-    data_dir: str = "data"
-    run_dir: str = "runs"
-    resume: str = ""
-    """A run directory to continue from its last checkpoints."""
-    device: str = "auto"
-    """auto (cuda if available) | cpu | cuda."""
-    threads: int = 0
-    """torch CPU threads (0 = torch's default)."""
-    log_every: int = 50
-    val_every: int = 500
-    ckpt_every: int = 500
-    skip_eval: bool = False
-    """Only train; evaluate later with evaluate.py."""
-    rqvae: rqvae.RQVAEConfig = field(default_factory=rqvae.RQVAEConfig)
-    prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
-    planner: mcts.PlannerConfig = field(default_factory=mcts.PlannerConfig)
-    stage1: StageConfig = field(default_factory=StageConfig)
-    stage2: StageConfig = field(default_factory=StageConfig)
-    eval: evaluate.EvalSettings = field(default_factory=evaluate.EvalSettings)
-
-
-TRAIN_PRESETS = {
-    # App. table: lr 1e-4, batch 512; the paper trains ~6 h on an RTX 5090 (steps not given).
-    "paper": dict(stage1=dict(steps=100_000, batch_size=512, lr=1e-4, warmup=2000),
-                  stage2=dict(steps=100_000, batch_size=512, lr=1e-4, warmup=2000)),
-    # NOTE(deviation): 2 CPU cores allow a few thousand steps per stage, so the cpu preset
-    # uses a higher learning rate (3e-4) and batch 256 instead of 1e-4 and 512. 6000 steps,
-    # not 3000: at 3000 the search lost to H = 0 on Hopper medium, at 6000 it wins (README).
-    "cpu": dict(stage1=dict(steps=6000, batch_size=256, lr=3e-4, warmup=200),
-                stage2=dict(steps=6000, batch_size=256, lr=3e-4, warmup=200)),
-    "tiny": dict(stage1=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),
-                 stage2=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),
-                 eval=dict(episodes=1, max_steps=30), log_every=10, val_every=15,
-                 ckpt_every=15),
-}  # fmt: skip
-
-
-def preset_config(preset: str, env: str) -> TrainConfig:
-    """The defaults a preset stands for (CLI flags then override any field)."""
-    if preset not in TRAIN_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(TRAIN_PRESETS)}")
-    envs.get_spec(env)
-    stage = preset
-    if preset == "paper" and env in envs.ADROIT:
-        stage = "paper-adroit"
-    p = TRAIN_PRESETS[preset]
-    cfg = TrainConfig(
-        env=env,
-        preset=preset,
-        rqvae=rqvae.RQVAEConfig(**rqvae.RQVAE_PRESETS[stage]),
-        prior=prior.PriorConfig(**prior.PRIOR_PRESETS[stage]),
-        planner=mcts.PlannerConfig(**mcts.PLANNER_PRESETS[stage]),
-        stage1=StageConfig(**p["stage1"]),
-        stage2=StageConfig(**p["stage2"]),
-        eval=evaluate.EvalSettings(**p.get("eval", {})),
-        **{k: v for k, v in p.items() if k not in ("stage1", "stage2", "eval")},
-    )
-    if env in envs.ADROIT and preset != "tiny":
-        cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
-    return cfg
+from config import StageConfig, TrainConfig
 
 
 def parse(argv=None) -> TrainConfig:
@@ -138,11 +41,13 @@ def parse(argv=None) -> TrainConfig:
     argv = sys.argv[1:] if argv is None else argv
     if any(a == "--resume" or a.startswith("--resume=") for a in argv):
         return resume_config(argv)
+    config.reject_derived(argv)
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default="cpu")
     pre.add_argument("--env", default="hopper")
     known, _ = pre.parse_known_args(argv)
-    return tyro.cli(TrainConfig, default=preset_config(known.preset, known.env), args=argv)
+    default = config.preset_config(known.preset, known.env)
+    return config.sync(tyro.cli(TrainConfig, default=default, args=argv))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -156,62 +61,27 @@ def lr_at(step: int, s: StageConfig) -> float:
     return s.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
-def versions() -> dict:
-    import gymnasium
-
-    return {
-        "torch": str(torch.__version__),
-        "numpy": np.__version__,
-        "gymnasium": gymnasium.__version__,
-    }
+STAGES = ("rqvae", "prior")
 
 
-def sync(cfg: TrainConfig, obs_dim: int, act_dim: int) -> None:
-    """One source for the shared sizes: the data and the top-level flags."""
-    cfg.rqvae = dataclasses.replace(
-        cfg.rqvae,
-        obs_dim=obs_dim,
-        act_dim=act_dim,
-        macro_len=cfg.macro_len,
-        context_len=cfg.context_len,
-    )
-    cfg.prior = dataclasses.replace(
-        cfg.prior,
-        obs_dim=obs_dim,
-        context_len=cfg.context_len,
-        codebook_size=cfg.rqvae.codebook_size,
-        depth=cfg.rqvae.depth,
-    )
-    cfg.planner = dataclasses.replace(cfg.planner, macro_len=cfg.macro_len, gamma=cfg.gamma)
+def stage_rngs(seed: int, stage: str) -> tuple[np.random.Generator, torch.Generator]:
+    """Independent numpy (batches) and torch (codebook restarts) streams for each stage."""
+    ss = np.random.SeedSequence([seed, STAGES.index(stage)])
+    rng_seq, torch_seq = ss.spawn(2)
+    gen = torch.Generator().manual_seed(int(torch_seq.generate_state(1, np.uint64)[0] >> 1))
+    return np.random.default_rng(rng_seq), gen
 
 
-def load_episodes(cfg: TrainConfig) -> list[data.Episode]:
-    """The dataset, built by collect.py first when it is one of ours and not on disk."""
-    import collect
-
-    try:
-        episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir)
-    except FileNotFoundError:
-        if cfg.dataset not in collect.DATASETS:
-            raise
-        print(f"no {cfg.dataset} dataset for {cfg.env} in {cfg.data_dir}: building it")
-        collect.build_datasets(
-            collect.CollectConfig(env=cfg.env, dataset=cfg.dataset, data_dir=cfg.data_dir, seed=0)
-        )
-        episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir)
-    envs.check_obs_dim(cfg.env, episodes[0].observations.shape[-1])
-    spec = envs.get_spec(cfg.env)
-    if episodes[0].actions.shape[-1] != spec.act_dim:
-        raise ValueError(
-            f"dataset actions have size {episodes[0].actions.shape[-1]}, but "
-            f"{cfg.env} has {spec.act_dim}; pass the --env it was made for"
-        )
-    if cfg.pomdp:
-        # NOTE(deviation): the paper masks "at evaluation time"; we mask the training data
-        # the same way, so the model never sees channels the agent will not have.
-        for ep in episodes:
-            ep.observations = envs.mask_observations(cfg.env, ep.observations)
-    return episodes
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay on the weight matrices of linear layers only; biases,
+    LayerNorms, embeddings and positions are not decayed (nanoGPT leaves biases and norms
+    alone; we also spare the embeddings). The codebook is a buffer, never decayed."""
+    matrices = {id(m.weight) for m in model.modules() if isinstance(m, torch.nn.Linear)}
+    params = [p for p in model.parameters() if p.requires_grad]
+    return [
+        {"params": [p for p in params if id(p) in matrices], "weight_decay": weight_decay},
+        {"params": [p for p in params if id(p) not in matrices], "weight_decay": 0.0},
+    ]
 
 
 class Logger:
@@ -248,12 +118,11 @@ def train_stage(
     periodic atomic checkpoints with RNG state, and resume from ``run/{name}.pt``."""
     path = run / f"{name}.pt"
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay, betas=(0.9, 0.95))
-    rng = np.random.default_rng([cfg.seed, len(name)])
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    opt = torch.optim.AdamW(param_groups(model, s.weight_decay), lr=s.lr, betas=(0.9, 0.95))
+    rng, gen = stage_rngs(cfg.seed, name)
     step = 0
     if path.is_file():
-        ck = torch.load(path, map_location=device, weights_only=True)
+        ck = config.load_stage(path, device)
         model.load_state_dict(ck["model"]["model"])
         if ck.get("done"):
             print(f"{name}: already trained ({ck['step']} steps), skipping")
@@ -264,25 +133,7 @@ def train_stage(
         torch.set_rng_state(ck["rng"]["torch"])
         step = ck["step"]
         print(f"{name}: resuming at step {step}")
-
-    def save(done: bool):
-        data.atomic_save(
-            {
-                "model": model.checkpoint(),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "done": done,
-                "train_config": asdict(cfg),
-                "versions": versions(),
-                "rng": {
-                    "numpy": rng.bit_generator.state,
-                    "generator": gen.get_state(),
-                    "torch": torch.get_rng_state(),
-                },
-                **extra,
-            },
-            path,
-        )
+    save = lambda done: config.save_stage(path, model, opt, step, done, cfg, rng, gen, **extra)
 
     bar = tqdm(total=s.steps, initial=step, desc=name, unit="step")
     t0 = time.time()
@@ -322,22 +173,23 @@ def train_stage(
 
 
 def train_one(cfg: TrainConfig) -> Path:
-    """Train one seed; returns the run directory."""
-    device = (
-        ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
-    )
+    """Train one seed on its dataset; returns the run directory."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    return fit(cfg, config.load_episodes(cfg))
+
+
+def fit(cfg: TrainConfig, episodes: list[data.Episode]) -> Path:
+    """Both stages on ``episodes`` into a new run directory (or ``cfg.resume``)."""
+    device = config.device_of(cfg.device)
     torch.manual_seed(cfg.seed)
-    episodes = load_episodes(cfg)
-    sync(cfg, episodes[0].observations.shape[-1], episodes[0].actions.shape[-1])
+    config.sync(cfg, episodes[0].observations.shape[-1], episodes[0].actions.shape[-1])
     prior.check_compatible(cfg.prior, cfg.rqvae)
     train_eps, val_eps = data.split_episodes(episodes, cfg.val_frac, cfg.seed)
-    sampler = data.ChunkSampler(train_eps, cfg.macro_len, cfg.context_len, cfg.gamma)
+    L, c, g = cfg.macro_len, cfg.context_len, cfg.gamma
+    sampler = data.ChunkSampler(train_eps, L, c, g, absorbing=cfg.absorbing)
     norm = sampler.normalizer
-    val_sampler = data.ChunkSampler(
-        val_eps or train_eps, cfg.macro_len, cfg.context_len, cfg.gamma, norm
-    )
+    val_sampler = data.ChunkSampler(val_eps or train_eps, L, c, g, norm, cfg.absorbing)
     val_chunk = val_sampler.sample(2048, np.random.default_rng(12345))
     st = data.dataset_stats(episodes)
     print(
@@ -351,7 +203,7 @@ def train_one(cfg: TrainConfig) -> Path:
         else (Path(cfg.run_dir) / f"{cfg.env}__{cfg.exp_name}__{cfg.seed}__{int(time.time())}")
     )
     run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    config.save_config(cfg, run)
     logger = Logger(run)
     extra = {"normalizer": norm.state_dict(), "dataset": cfg.dataset}
     to = lambda ch: (ch.tokens.to(device), ch.pad.to(device), ch.valid.to(device))
@@ -407,12 +259,14 @@ def train_one(cfg: TrainConfig) -> Path:
 MODEL_FIELDS = (
     "env",
     "dataset",
+    "data_size",
     "preset",
     "seed",
     "pomdp",
     "macro_len",
     "context_len",
     "gamma",
+    "absorbing",
     "rqvae",
     "prior",
     "stage1",
@@ -426,10 +280,8 @@ def resume_config(argv) -> TrainConfig:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--resume", default="")
     run = pre.parse_known_args(argv)[0].resume
-    path = Path(run) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: --resume takes a run directory of train.py")
-    saved = from_dict(json.loads(path.read_text()))
+    config.reject_derived(argv)
+    saved = config.load_config(run)
     cfg = tyro.cli(TrainConfig, default=saved, args=argv)
     diff = [k for k in MODEL_FIELDS if getattr(cfg, k) != getattr(saved, k)]
     if diff:
@@ -441,18 +293,6 @@ def resume_config(argv) -> TrainConfig:
     return cfg
 
 
-def from_dict(d: dict) -> TrainConfig:
-    sub = {
-        "rqvae": rqvae.RQVAEConfig,
-        "prior": prior.PriorConfig,
-        "stage1": StageConfig,
-        "stage2": StageConfig,
-    }
-    kw = {k: (sub[k](**v) if k in sub else v) for k, v in d.items()}
-    kw.update(planner=evaluate.saved_planner(d), eval=evaluate.saved_eval(d))  # lists -> tuples
-    return TrainConfig(**kw)
-
-
 def main(cfg: TrainConfig) -> list[Path]:
     t0 = time.time()
     runs = []
@@ -462,7 +302,7 @@ def main(cfg: TrainConfig) -> list[Path]:
         runs.append(run)
         print(f"trained {run} in {(time.time() - t0) / 60:.1f} min")
         if not cfg.skip_eval:
-            evaluate.evaluate(run, one.eval)
+            evaluate.evaluate(run, one.eval, device=config.device_of(cfg.device))
     if not cfg.skip_eval and len(runs) > 1:
         aggregate(
             runs,

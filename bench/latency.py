@@ -9,14 +9,15 @@ per second with R = 1 and R = 20 roots planned in one batched call, with the spl
 tree construction (model calls) and search (numpy). Writes latency.json and latency.png.
 """
 
-import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mcts  # noqa: E402
@@ -61,12 +62,17 @@ def time_decision(model, cfg, R, c, repeats):
     return total, build / repeats, search / repeats
 
 
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--out", default="bench/results")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
-    args = p.parse_args()
+@dataclass
+class LatencyConfig:
+    repeats: int = 5
+    """Timed decisions per setting (after one warm-up)."""
+    out: str = "bench/results"
+    """Folder for latency.json and latency.png."""
+    threads: int = 0
+    """torch threads (0 = torch's default; 1 when another job shares the cores)."""
+
+
+def main(args: LatencyConfig):
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -137,4 +143,4 @@ def plot(rows, path):
 
 
 if __name__ == "__main__":
-    main()
+    main(tyro.cli(LatencyConfig))

@@ -1,196 +1,194 @@
-"""Does the planner's score pick better macro-actions? Checked against the simulator (not a test).
+"""Does the search pick better macro-actions? Checked against the simulator (not a test).
 
-    python bench/q_check.py --checkpoint runs/<run> [--episodes 24] [--horizon 150]
+    python bench/q_check.py --checkpoint runs/<run> [--episodes 24] [--pause-at 30 90 150]
 
-The H = 0 agent drives R episodes; at a few times it pauses and, for every paused state, the
-prior's greedy stack and ``--candidates`` sampled stacks are scored exactly as
-``mcts.build_tree`` scores them (``G^(L) + gamma^L G(next)`` over N outcomes). Each candidate
-is then *executed* from a copy of the simulator state (same hidden force and force noise),
-followed by ``--horizon`` steps of the dataset's behavior policy (common random numbers across
-the candidates of a state). That gives the true discounted Q of every candidate, so we can
-ask: does the predicted score rank candidates within a state, and does the top-scored one
-beat the greedy one? A second rollout with other behavior-policy noise gives the noise
-ceiling: how much of the true Q spread within a state the candidate itself decides.
+The I-TAP agent itself (the run's planner, ``evaluate.decide``) drives R episodes. At a few
+times it pauses, and for every paused state the root children of its own search tree (with
+their tree scores ``G^(L) + gamma^L G(next)``, searched Q values and visit counts) and the
+prior's greedy stack (the H = 0 choice) are *executed* from exact copies of the simulator
+(``envs.clone_env``: same hidden force and force noise), each followed by the dataset's
+behavior policy to the episode's end (``--horizon 0``; common random numbers across the
+candidates of a state). That gives the true discounted Q of every candidate, so we can ask:
+does the score, the searched Q or the visit count rank the candidates within a state, and is
+the executed choice (the most-visited root child) better than the greedy stack? A second
+rollout with other behavior-policy noise gives the noise ceiling: how much of the true Q's
+spread within a state the candidate itself decides.
 """
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import collect  # noqa: E402
+import config  # noqa: E402
 import envs  # noqa: E402
 import evaluate  # noqa: E402
-import mcts  # noqa: E402
-import train  # noqa: E402
 
 
-def within_corr(x, y):
-    """Mean over rows of the Pearson correlation of x and y along the last axis."""
-    x = x - x.mean(1, keepdims=True)
-    y = y - y.mean(1, keepdims=True)
-    den = np.sqrt((x**2).sum(1) * (y**2).sum(1))
-    ok = den > 0
-    return float(((x * y).sum(1)[ok] / den[ok]).mean())
+@dataclass
+class QCheckConfig:
+    checkpoint: str
+    """Run directory written by train.py (a Stochastic MuJoCo run)."""
+    episodes: int = 24
+    """Episodes driven by the I-TAP agent (spread over --regimes)."""
+    pause_at: tuple[int, ...] = (30, 90, 150)
+    """Primitive steps at which the agent pauses (states of episodes still running)."""
+    regimes: tuple[float, ...] = (0.0, 2.5, 5.0)
+    horizon: int = 0
+    """Behavior-policy steps after the candidate's macro-action (0 = to the episode's end)."""
+    seed: int = 1
+    """Episode seeds (keep them apart from the evaluation seeds, 0)."""
+    threads: int = 1
+    out: str = ""
+    """Save the per-candidate arrays here (.npz)."""
 
 
-@torch.no_grad()
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--episodes", type=int, default=24, help="episodes driven by the H=0 agent")
-    p.add_argument("--pause-at", type=int, nargs="+", default=[30, 90, 150])
-    p.add_argument("--candidates", type=int, default=16)
-    p.add_argument("--horizon", type=int, default=150)
-    p.add_argument("--regimes", type=float, nargs="+", default=[0.0, 2.5, 5.0])
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--out", default="", help="save the per-candidate arrays (.npz)")
-    args = p.parse_args()
-    torch.set_num_threads(1)
-    model, norm, saved = evaluate.load_run(args.checkpoint)
-    cfg = train.from_dict(saved)
-    pl, rq = cfg.planner, model.rq
-    L, c, gamma = cfg.macro_len, cfg.context_len, cfg.gamma
-    name = saved["env"]
-    spec = envs.get_spec(name)
-    scores = json.loads((Path("policies") / name / "snapshots.json").read_text())
+def within_corr(x, y, mask):
+    """Mean over rows of the Pearson correlation of x and y over the row's ``mask`` entries
+    (rows with fewer than 3 entries or no spread are skipped)."""
+    m = mask.astype(float)
+    n = m.sum(1, keepdims=True)
+    xm = x - (x * m).sum(1, keepdims=True) / np.maximum(n, 1)
+    ym = y - (y * m).sum(1, keepdims=True) / np.maximum(n, 1)
+    num = (xm * ym * m).sum(1)
+    den = np.sqrt((xm**2 * m).sum(1) * (ym**2 * m).sum(1))
+    ok = (den > 1e-12) & (n[:, 0] >= 3)
+    return float((num[ok] / den[ok]).mean()) if ok.any() else float("nan")
+
+
+def behavior_actor(name: str):
+    pdir = collect.POLICY_DIR / name
+    scores = json.loads((pdir / "snapshots.json").read_text())
     _, medium, _ = collect.pick_snapshots(name, scores)
-    actor = collect.load_actor(Path("policies") / name / f"{medium}.pt")
-
-    regimes = [args.regimes[i % len(args.regimes)] for i in range(args.episodes)]
-    batch = envs.EnvBatch(name, regimes)
-    R, T = batch.num, max(args.pause_at) + 1
-    obs_h = np.zeros((R, T + L + 1, spec.obs_dim), np.float32)
-    act_h = np.zeros((R, T + L, spec.act_dim), np.float32)
-    rew_h = np.zeros((R, T + L))
-    obs_h[:, 0] = batch.reset([args.seed * 1000 + i for i in range(R)])
-    gens = [torch.Generator().manual_seed(args.seed * 1000 + i) for i in range(R)]
-    h0 = mcts.PlannerConfig(**{**vars(pl), "tree_depth": 0})
-    keys = "pred pred2 crn crn2 GL Gn Gcur logit Q Q2 GLtrue regime".split()
-    rec = {k: [] for k in keys}
-    t = 0
-    while t < T and not batch.done.all():
-        live = np.flatnonzero(~batch.done)
-        tok, pad = evaluate.context_tokens(obs_h[live], act_h[live], rew_h[live], t, L, c, gamma)
-        tok = norm.normalize(tok)
-        tok[pad] = 0.0
-        codes = rq.encode(torch.from_numpy(tok), torch.from_numpy(pad))
-        obs = torch.from_numpy(obs_h[live, t])
-        padt = torch.from_numpy(pad)
-        if t in args.pause_at:
-            node = model.node(obs, codes, padt)
-            P, S, N = len(live), args.candidates, pl.n_outcomes
-            g = torch.Generator().manual_seed(args.seed * 7 + t)
-            u = torch.rand(P, S, codes.shape[-1], generator=g)
-            cand, logit = model.sample(node, S, 1, u, pl.sample_temperature, pl.sample_top)
-            stacks = torch.cat([model.greedy(node).unsqueeze(1), cand], 1)  # greedy first
-            lp = model.prior.log_prob_from(node["h"], stacks)
-            shape = (P, S + 1, N, codes.shape[-1])
-            score = lambda uo: mcts.score_candidates(model, node, stacks, uo, pl)[0]
-            pred, GL, Gn, _ = mcts.score_candidates(
-                model, node, stacks, torch.rand(shape, generator=g), pl
-            )
-            Gn = Gn.mean(-1)
-            # the same with fresh outcome draws, and with draws shared by a state's candidates
-            # (common random numbers), twice
-            pred2 = score(torch.rand(shape, generator=g))
-            crn = [score(torch.rand(P, 1, *shape[2:], generator=g).expand(shape)) for _ in "ab"]
-            rec["pred2"].append(pred2.numpy())
-            rec["crn"].append(crn[0].numpy())
-            rec["crn2"].append(crn[1].numpy())
-            # decoded macro-actions of all candidates, one decoder call (P, S+1, L, a)
-            f = model._decode(node, stacks.unsqueeze(2))
-            acts = f["actions"][:, :, 0].clamp(-1, 1).numpy()
-            rec["Gcur"].append(f["G"][:, :, 0].numpy())  # the current token's own decoded G
-            Q, GLt = rollout_q(name, batch, live, acts, actor, args, gamma, L, args.seed * 31 + t)
-            # the noise ceiling: the same candidates, another draw of the behavior policy's noise
-            rec["Q2"].append(rollout_q(name, batch, live, acts, actor, args, gamma, L, -1 - t)[0])
-            for k, v in (("pred", pred), ("GL", GL), ("Gn", Gn), ("logit", lp)):
-                rec[k].append(v.numpy())
-            rec["Q"].append(Q)
-            rec["GLtrue"].append(GLt)
-            rec["regime"].append(np.array(batch.regimes)[live])
-        actions = mcts.plan(model, obs, codes, padt, h0, [gens[i] for i in live]).actions.numpy()
-        for j in range(L):
-            evaluate.step_logged(batch, live, actions[:, j], t, obs_h, act_h, rew_h)
-            t += 1
-    batch.close()
-    d = {k: np.concatenate(v) for k, v in rec.items()}
-    report(d)
-    if args.out:
-        np.savez(args.out, **d)
+    return collect.load_actor(pdir / f"{medium}.pt")
 
 
-def rollout_q(name, batch, live, acts, actor, args, gamma, L, seed):
-    """True discounted return of each candidate macro-action then the behavior policy."""
-    P, S = acts.shape[:2]
+def rollout_q(name, batch, live, acts, actor, steps, gamma, seed):
+    """True discounted return of each candidate macro-action ``acts`` ``(P, S, L, a)`` from
+    the states of ``batch.envs[live]``, then ``steps`` behavior-policy steps -> ``(P, S)``."""
+    P, S, L = acts.shape[:3]
     sims = [envs.clone_env(name, batch.envs[i]) for i in live for _ in range(S)]
     alive = np.ones(P * S, dtype=bool)
     ret = np.zeros(P * S)
-    GL = np.zeros(P * S)
     g = torch.Generator().manual_seed(seed % 2**31)
-    obs = None
-    for k in range(L + args.horizon):
+    obs = np.zeros((P * S, batch.envs[0].observation_space.shape[0]))
+    for k in range(L + steps):
+        if not alive.any():
+            break
         if k < L:
             a = acts[:, :, k].reshape(P * S, -1)
-        else:
-            # the same policy noise for all candidates of a state (common random numbers)
+        else:  # the same policy noise for all candidates of a state (common random numbers)
             eps = torch.randn(P, 1, acts.shape[-1], generator=g).expand(-1, S, -1)
             a = actor.act(obs, eps=eps.reshape(P * S, -1))
-        obs = np.zeros((P * S, batch.envs[0].observation_space.shape[0]))
         for i in np.flatnonzero(alive):
-            o, r, term, trunc, _ = sims[i].step(a[i])
-            obs[i] = o
+            obs[i], r, term, trunc, _ = sims[i].step(a[i])
             ret[i] += gamma**k * r
-            if k < L:
-                GL[i] += gamma**k * r
             alive[i] = not (term or trunc)
     for e in sims:
         e.close()
-    return ret.reshape(P, S), GL.reshape(P, S)
+    return ret.reshape(P, S)
 
 
-def report(d):
-    pred, Q = d["pred"], d["Q"]
+@torch.no_grad()
+def main(args: QCheckConfig) -> dict:
+    torch.set_num_threads(args.threads)
+    run = config.load_run(args.checkpoint)
+    cfg, model = run.cfg, run.model
+    name, L, gamma = cfg.env, cfg.macro_len, cfg.gamma
+    if cfg.planner.tree_depth == 0:
+        raise ValueError("q_check inspects the search tree: the run's planner has tree_depth 0")
+    actor = behavior_actor(name)
+    spec = envs.get_spec(name)
+    regimes = [args.regimes[i % len(args.regimes)] for i in range(args.episodes)]
+    batch = envs.EnvBatch(name, regimes, cfg.pomdp)
+    seeds = [args.seed * 100_003 + i for i in range(batch.num)]
+    T = max(args.pause_at) + 1
+    hist = evaluate.History.start(batch, seeds, T + L, L)  # room for the last macro-action
+    gens = [torch.Generator().manual_seed(s * 7919 + 17) for s in seeds]
+    rec = {k: [] for k in "score q visits valid Q Q2 executed regime".split()}
+    t = 0
+    while t < T and not batch.done.all():
+        live = np.flatnonzero(~batch.done)
+        d = evaluate.decide(run, hist, live, t, cfg.planner, [gens[i] for i in live])
+        if t in args.pause_at:
+            plan, tree = d.plan, d.plan.tree
+            kids = tree.children(np.zeros(len(live), dtype=np.int64))
+            rows = np.arange(len(live))[:, None]
+            node = model.node(d.obs, d.codes, d.pad)
+            greedy = model.greedy(node).unsqueeze(1)  # (P, 1, D): candidate 0
+            stacks = torch.cat([greedy, torch.from_numpy(plan.root_stacks)], 1)
+            acts = model.decode_current(node, stacks)["actions"].cpu().numpy()
+            steps = args.horizon or spec.max_steps - t - L
+            Q = rollout_q(name, batch, live, acts, actor, steps, gamma, args.seed * 31 + t)
+            rec["Q2"].append(rollout_q(name, batch, live, acts, actor, steps, gamma, -1 - t))
+            rec["Q"].append(Q)
+            rec["valid"].append(tree.valid[rows, kids])
+            rec["score"].append(tree.score[rows, kids])
+            rec["q"].append(plan.q)
+            rec["visits"].append(plan.visits.astype(float))
+            same = (plan.root_stacks == plan.stack.cpu().numpy()[:, None]).all(-1)
+            rec["executed"].append((same & tree.valid[rows, kids]).argmax(1))
+            rec["regime"].append(np.array(batch.regimes)[live])
+        actions = d.plan.actions.cpu().numpy()
+        for j in range(L):
+            hist.step(batch, live, actions[:, j], t)
+            t += 1
+    batch.close()
+    res = {k: np.concatenate(v) for k, v in rec.items()}
+    summary = report(res)
+    if args.out:
+        np.savez(args.out, **res)
+    return summary
+
+
+def report(d) -> dict:
+    """Print and return the within-state rankings and the executed choice's true Q."""
+    Q, valid, ex = d["Q"], d["valid"], d["executed"]
     P = len(Q)
-    best = pred[:, 1:].argmax(1) + 1
     rows = np.arange(P)
-    print(f"{P} states, {Q.shape[1] - 1} sampled candidates + the greedy stack each")
-    print(f"within-state corr(pred score, true Q): {within_corr(pred, Q):+.3f}")
-    print(f"within-state corr(pred G^(L), true G^(L)): {within_corr(d['GL'], d['GLtrue']):+.3f}")
-    Gn_true = Q - d["GLtrue"]
-    print(f"within-state corr(pred G_next, true rest): {within_corr(d['Gn'], Gn_true):+.3f}")
-    print(f"within-state corr(current token G, true Q): {within_corr(d['Gcur'], Q):+.3f}")
-    print(f"within-state corr(prior log-prob, true Q): {within_corr(d['logit'], Q):+.3f}")
-    print(f"across-state corr(pred, Q) of greedy: {np.corrcoef(pred[:, 0], Q[:, 0])[0, 1]:+.3f}")
+    kids_Q = Q[:, 1:]  # column 0 is the greedy stack
+    n_kids = valid.sum(1)
+    mean_kid = (kids_Q * valid).sum(1) / np.maximum(n_kids, 1)
+    best_kid = np.where(valid, kids_Q, -np.inf).max(1)
+    executed = kids_Q[rows, ex]
+    se = lambda x: x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
+    out = {
+        "states": P,
+        "root_children": float(n_kids.mean()),
+        "corr_score_Q": within_corr(d["score"], kids_Q, valid),
+        "corr_searchQ_Q": within_corr(d["q"], kids_Q, valid),
+        "corr_visits_Q": within_corr(d["visits"], kids_Q, valid),
+        "noise_ceiling": within_corr(kids_Q, d["Q2"][:, 1:], valid),
+        "Q_executed": float(executed.mean()),
+        "Q_greedy": float(Q[:, 0].mean()),
+        "Q_mean_child": float(mean_kid.mean()),
+        "Q_best_child": float(best_kid.mean()),
+        "executed_minus_greedy": [float((executed - Q[:, 0]).mean()), se(executed - Q[:, 0])],
+        "executed_minus_mean_child": [float((executed - mean_kid).mean()), se(executed - mean_kid)],
+    }
+    print(f"{P} states of I-TAP's own episodes, {out['root_children']:.1f} root children each")
+    print("within-state correlation with the true Q over the root children:")
     print(
-        f"true Q  greedy {Q[:, 0].mean():.2f} | sampled mean {Q[:, 1:].mean():.2f} | "
-        f"top-scored sample {Q[rows, best].mean():.2f} | best possible {Q.max(1).mean():.2f}"
-    )
-    diff = Q[rows, best] - Q[:, 0]
-    print(f"top-scored minus greedy: {diff.mean():+.2f} +- {diff.std() / np.sqrt(P):.2f}")
-    redo = within_corr(pred, d["pred2"])
-    print(f"within-state corr(pred, pred with fresh outcomes): {redo:+.3f}")
-    print(
-        f"  same with common outcome draws: {within_corr(d['crn'], d['crn2']):+.3f}; "
-        f"corr(crn score, true Q) {within_corr(d['crn'], Q):+.3f}"
+        f"  tree score {out['corr_score_Q']:+.3f} | searched Q {out['corr_searchQ_Q']:+.3f} | "
+        f"visits {out['corr_visits_Q']:+.3f} | noise ceiling {out['noise_ceiling']:+.3f}"
     )
     print(
-        f"spread within a state: G^(L) {d['GL'][:, 1:].std(1).mean():.2f}, "
-        f"G_next {d['Gn'][:, 1:].std(1).mean():.2f}, "
-        f"true G^(L) {d['GLtrue'][:, 1:].std(1).mean():.3f}"
+        f"true Q: executed {out['Q_executed']:.2f} | greedy (H = 0) {out['Q_greedy']:.2f} | "
+        f"mean root child {out['Q_mean_child']:.2f} | best root child {out['Q_best_child']:.2f}"
     )
-    ceiling = within_corr(Q, d["Q2"])
-    print(
-        f"noise ceiling: within-state corr(true Q, true Q with other policy noise) {ceiling:+.3f}"
-    )
-    spread = Q[:, 1:].std(1).mean()
-    print(f"true-Q spread within a state {spread:.2f}, predicted {pred[:, 1:].std(1).mean():.2f}")
+    for k in ("executed_minus_greedy", "executed_minus_mean_child"):
+        print(f"{k.replace('_', ' ')}: {out[k][0]:+.2f} +- {out[k][1]:.2f}")
+    return out
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main(tyro.cli(QCheckConfig))
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"error: {e}")

@@ -7,15 +7,16 @@ memory is the process's resident-set high-water mark (CPU) or torch's allocator 
 Each preset runs in its own process so that one's peak does not hide the other's.
 """
 
-import argparse
 import json
 import resource
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import rqvae  # noqa: E402
@@ -52,34 +53,25 @@ def run_one(preset: str, batch: int, repeats: int, device: str) -> dict:
     }  # fmt: skip
 
 
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--presets", nargs="+", default=["cpu", "paper"])
-    p.add_argument("--batch", type=int, default=512)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args()
+@dataclass
+class ThroughputConfig:
+    presets: tuple[str, ...] = ("cpu", "paper")
+    """RQ-VAE presets to measure, each in a fresh process (clean peak memory)."""
+    batch: int = 512
+    repeats: int = 5
+    one: bool = False
+    """(internal) measure the first preset in this process and print JSON."""
+
+
+def main(args: ThroughputConfig):
     device = "cuda" if torch.cuda.is_available() else "cpu"
     if args.one:
         print(json.dumps(run_one(args.presets[0], args.batch, args.repeats, device)))
         return
     for preset in args.presets:
-        out = subprocess.run(
-            [
-                sys.executable,
-                __file__,
-                "--one",
-                "--presets",
-                preset,
-                "--batch",
-                str(args.batch),
-                "--repeats",
-                str(args.repeats),
-            ],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
+        cmd = [sys.executable, __file__, "--one", "--presets", preset,
+               "--batch", str(args.batch), "--repeats", str(args.repeats)]  # fmt: skip
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
         r = json.loads(out.stdout.strip().splitlines()[-1])
         print(
             f"{r['preset']:>6} ({r['params_m']:.2f}M params, {r['device']}, "
@@ -90,4 +82,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(tyro.cli(ThroughputConfig))

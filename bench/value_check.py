@@ -8,37 +8,43 @@ current stack and sampled candidate stacks exactly as ``mcts.build_tree`` does
 return-to-go ``G_t`` of the chunk's current token.
 """
 
-import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import config  # noqa: E402
 import data  # noqa: E402
-import evaluate  # noqa: E402
 import mcts  # noqa: E402
-import train  # noqa: E402
+
+
+@dataclass
+class ValueCheckConfig:
+    checkpoint: str
+    """Run directory written by train.py."""
+    chunks: int = 512
+    """Validation chunks to score."""
+    candidates: int = 16
+    """Sampled candidate stacks per chunk, besides the real one."""
 
 
 @torch.no_grad()
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--chunks", type=int, default=512)
-    p.add_argument("--candidates", type=int, default=16)
-    args = p.parse_args()
-    model, norm, saved = evaluate.load_run(args.checkpoint)
-    cfg = train.from_dict(saved)
-    _, val = data.split_episodes(train.load_episodes(cfg), cfg.val_frac, cfg.seed)
-    sampler = data.ChunkSampler(val, cfg.macro_len, cfg.context_len, cfg.gamma, norm)
-    rng = np.random.default_rng(0)
-    ch = sampler.sample(args.chunks, rng)
+def main(args: ValueCheckConfig):
+    run = config.load_run(args.checkpoint)
+    cfg, model = run.cfg, run.model
+    _, val = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
+    sampler = data.ChunkSampler(
+        val, cfg.macro_len, cfg.context_len, cfg.gamma, run.norm, cfg.absorbing
+    )
+    ch = sampler.sample(args.chunks, np.random.default_rng(0))
     keep = ch.valid[:, -1]  # the next token is real, so G_t is fully known
     c, o = cfg.context_len, cfg.rqvae.obs_dim
     tokens, pad = ch.tokens[keep], ch.pad[keep]
-    env = norm.unnormalize(tokens.numpy())
+    env = run.norm.unnormalize(tokens.numpy())
     codes = model.rq.encode(tokens, pad)
     obs = torch.from_numpy(env[:, c, 2 : 2 + o])
     node = model.node(obs, codes[:, :c], pad[:, :c])
@@ -63,4 +69,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(tyro.cli(ValueCheckConfig))

@@ -54,3 +54,31 @@ def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overr
         **{**prior.PRIOR_PRESETS["tiny"], **pr_over},
     )
     return prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
+
+
+def falling_episodes(n=150, T=40, p_fall=0.08, seed=0):
+    """A tempting fall: each step the "fall" action (about -0.5) is taken with probability
+    ``p_fall``; it pays 3 instead of the 1 of the safe action (+0.5) and ends the episode
+    (a termination). Episodes that never fall are truncated at T."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for _ in range(n):
+        phase = rng.uniform(0, 2 * np.pi)
+        steps = phase + 0.3 * np.arange(T + 1)
+        o = np.stack([np.sin(steps), np.cos(steps), rng.normal(0, 0.1, T + 1)], -1)
+        fall = rng.random(T) < p_fall
+        a = np.where(fall, -0.5, 0.5)[:, None] + rng.normal(0, 0.05, (T, 1))
+        end = int(np.argmax(fall)) + 1 if fall.any() else T
+        term, trunc = np.zeros(end, bool), np.zeros(end, bool)
+        (term if fall.any() else trunc)[-1] = True
+        eps.append(
+            data.Episode(
+                o[: end + 1].astype(np.float32),
+                a[:end].astype(np.float32),
+                np.where(fall, 3.0, 1.0)[:end].astype(np.float32),
+                term,
+                trunc,
+                0.0,
+            )
+        )
+    return eps

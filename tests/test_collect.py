@@ -14,27 +14,30 @@ def test_collect_end_to_end_tiny(tmp_path):
         retrain=True,
         steps_per_regime=200,
         snapshot_every=100,
-        episodes_per_regime=2,
+        size=3 * 60,
         eval_episodes=2,
         num_envs=2,
-        replay_steps_per_snapshot=50,
         policy_dir=str(tmp_path / "pol"),
         data_dir=str(tmp_path / "data"),
     )
     collect.main(cfg)
     scores = json.loads((tmp_path / "pol/hopper/snapshots.json").read_text())
     assert set(scores) == {"snapshot_0000000", "snapshot_0000100", "snapshot_0000200"}
-    med = data.load_dataset("medium", "hopper", cfg.data_dir)
-    assert len(med) == 6 and sorted({e.regime for e in med}) == [0.0, 2.5, 5.0]
-    me = data.load_dataset("medium-expert", "hopper", cfg.data_dir)
-    assert len(me) == 12
-    rep = data.load_dataset("medium-replay", "hopper", cfg.data_dir)
-    _, medium, _ = collect.pick_snapshots("hopper", scores)
-    n_snap = sorted(scores).index(medium) + 1
-    assert sum(len(e) for e in rep) == 3 * 50 * n_snap  # exact step budget per snapshot
-    stats = json.loads((tmp_path / "data/itap/hopper/medium-v0/stats.json").read_text())
-    assert stats["regimes"]["2.5"]["episodes"] == 2
-    assert "collect" in stats["command"] or "pytest" in stats["command"]
+    for name in collect.DATASETS:  # --size transitions, a third per regime
+        eps = data.load_dataset(name, "hopper", cfg.data_dir, cfg.size)
+        assert sorted({e.regime for e in eps}) == [0.0, 2.5, 5.0]
+        for r in (0.0, 2.5, 5.0):
+            assert sum(len(e) for e in eps if e.regime == r) == 60, (name, r)
+        # the statistics table describes the data as it reads back
+        path = tmp_path / "data" / data.local_id("hopper", name, cfg.size) / "stats.json"
+        stats = json.loads(path.read_text())
+        for r, row in stats["regimes"].items():
+            mine = [e for e in eps if e.regime == float(r)]
+            assert row["episodes"] == len(mine) and row["transitions"] == 60
+    # medium-expert: half from the medium snapshot, half from the expert one
+    me = data.load_dataset("medium-expert", "hopper", cfg.data_dir, cfg.size)
+    med = data.load_dataset("medium", "hopper", cfg.data_dir, cfg.size)
+    np.testing.assert_array_equal(me[0].observations[:5], med[0].observations[:5])
 
 
 def test_rollout_is_seeded_and_consistent(tmp_path):

@@ -54,7 +54,7 @@ def write_hdf5(path, flat):
 
 def test_minari_round_trip(tmp_path):
     eps = make_episodes()
-    data.write_minari("itap/toy/medium-v0", eps, tmp_path)
+    data.write_minari(data.local_id("toy", "medium"), eps, tmp_path)
     back = data.load_dataset("medium", "toy", tmp_path)
     assert_same(eps, back)
     assert [e.regime for e in back] == [e.regime for e in eps]
@@ -154,6 +154,27 @@ def test_tokens_layout_any_offset_and_padding():
     assert tok[3, 0] == 0 and tok[3, 1] == 0 and np.all(tok[3, 5:] == 0)
 
 
+def test_terminations_are_absorbing_truncations_are_padding():
+    eps = make_episodes(n=2, lengths=[7, 9])  # episode 0 terminates, episode 1 is truncated
+    L, g = 3, 0.99
+    ep, t = np.array([0, 0, 1]), np.array([7, 10, 9])
+    tok, real = data.TokenTable(eps, L, g).tokens(ep, t)
+    assert list(real) == [True, True, False]  # after a fall: a real token; after a time limit: not
+    for i in (0, 1):  # the absorbing token: zero returns, the final observation, no action
+        assert tok[i, 0] == 0 and tok[i, 1] == 0 and np.all(tok[i, 5:] == 0)
+        np.testing.assert_array_equal(tok[i, 2:5], eps[0].observations[7])
+    _, real = data.TokenTable(eps, L, g, absorbing=False).tokens(ep, t)
+    assert not real.any()
+    # the sampler also draws the absorbing step as a current token, of terminated episodes only
+    s = data.ChunkSampler(eps, L, 2, g)
+    assert len(s) == 7 + 1 + 9
+    assert set(s.t_of_step[s.ep_of_step == 0]) == set(range(8))
+    assert set(s.t_of_step[s.ep_of_step == 1]) == set(range(9))
+    ch = s.chunk_at(np.array([0, 0, 1]), np.array([5, 7, 8]))  # next token past the end
+    assert ch.valid[:, -1].tolist() == [True, True, False]
+    assert len(data.ChunkSampler(eps, L, 2, g, absorbing=False)) == 7 + 9
+
+
 def test_chunks_shapes_masks_and_normalizer_round_trip():
     eps = make_episodes(n=6)
     c, L = 3, 2
@@ -199,6 +220,6 @@ def test_split_is_by_episode_and_seeded():
 def test_minari_write_under_a_relative_data_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     eps = make_episodes(n=2)
-    data.write_minari("itap/toy/medium-v0", eps, "data")
-    assert_same(eps, data.load_dataset("medium", "toy", "data"))
-    assert [p.name for p in (tmp_path / "data/itap/toy").iterdir()] == ["medium-v0"]  # no temp
+    data.write_minari(data.local_id("toy", "medium", 100_000), eps, "data")
+    assert_same(eps, data.load_dataset("medium", "toy", "data", 100_000))
+    assert [p.name for p in (tmp_path / "data/itap/toy").iterdir()] == ["medium-100k-v0"]

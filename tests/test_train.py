@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import collect
+import config
 import data
 import evaluate
 import train
@@ -98,7 +99,7 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path):
     assert r.returncode != 0 and "not a readable HDF5 file" in r.stderr
     assert not list(tmp_path.glob("hopper__*"))  # no run directory was started
     r = cli("train.py", "--env", "walker2d", "--preset", "tiny", "--data-dir", str(tiny_data),
-            "--dataset", "itap/hopper/medium-v0", "--run-dir", str(tmp_path))  # fmt: skip
+            "--dataset", data.local_id("hopper", "medium"), "--run-dir", str(tmp_path))  # fmt: skip
     assert r.returncode != 0 and "size 11" in r.stderr and "walker2d" in r.stderr
     r = cli("evaluate.py", "--checkpoint", str(tmp_path / "missing"))
     assert r.returncode != 0 and "missing" in r.stderr
@@ -109,14 +110,14 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path):
 def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
     run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
     with pytest.raises(ValueError, match="unknown planner setting 'depth'"):
-        evaluate.evaluate(run, evaluate.EvalSettings(episodes=1, max_steps=6),
+        evaluate.evaluate(run, config.EvalSettings(episodes=1, max_steps=6),
                           compare=("depth=0",))  # fmt: skip
-    res = evaluate.evaluate(run, evaluate.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",)),
+    res = evaluate.evaluate(run, config.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",)),
                             compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
     assert "tree_depth=0 - tree_depth=2" in res["paired"]
     out = run / "eval/compare__tree_depth-2__tree_depth-0"
     first = (out / "results.json").read_text()
-    evaluate.evaluate(run, evaluate.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",), seed=1),
+    evaluate.evaluate(run, config.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",), seed=1),
                       compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
     assert (out / "results.json").read_text() == first  # another episode set: its own folder
     assert (out / "seed1/results.json").is_file()

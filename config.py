@@ -1,0 +1,376 @@
+"""One home for a run on disk: the configs and presets, ``config.json``, checkpoints, ``load_run``.
+
+Paper: App. "Implementation Details" (Table "List of Hyper-parameters": the ``paper`` presets).
+
+A run folder ``runs/{env}__{exp_name}__{seed}__{time}/`` holds
+
+* ``config.json``: the ``TrainConfig`` it was trained with (``save_config`` / ``load_config``;
+  a missing or unknown section is one clear error, never a ``KeyError``);
+* ``rqvae.pt`` and ``prior.pt``: one self-describing checkpoint per stage (``save_stage`` /
+  ``load_stage``: weights, optimizer, RNG streams, step, the normalizer, library versions),
+  written atomically;
+* ``eval/``: what ``evaluate.py`` wrote.
+
+``train.py``, ``evaluate.py`` and ``bench/`` read runs only through this file. Sizes that come
+from the data (``obs_dim``, ``act_dim``) or from one top-level flag (``--macro-len``,
+``--context-len``, ``--gamma``, ``--rqvae.depth``, ``--rqvae.codebook-size``) are copied into
+the stage configs by ``sync``; passing them to a stage directly is an error (``DERIVED``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import typing
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import collect
+import data
+import envs
+import mcts
+import prior
+import rqvae
+
+# --------------------------------------------------------------------------- configs
+
+
+@dataclass
+class StageConfig:
+    steps: int = 6000
+    """Optimizer steps."""
+    batch_size: int = 256
+    lr: float = 3e-4
+    """Peak learning rate (linear warm-up, cosine decay to 10 %)."""
+    warmup: int = 200
+    weight_decay: float = 0.01
+    """AdamW decay of the linear layers' weight matrices (nothing else is decayed)."""
+    grad_clip: float = 1.0
+
+
+@dataclass
+class EvalSettings:
+    regimes: tuple[str, ...] = ()
+    """Force regimes to evaluate; empty = the training regimes and the largest held-out one."""
+    heldout: bool = False
+    """Also evaluate every held-out regime."""
+    episodes: int = 5
+    """Episodes per regime (per seed)."""
+    seed: int = 0
+    max_steps: int = 0
+    """Cut episodes at this many steps (0 = the env's horizon)."""
+    replan_every: int = 0
+    """Primitive steps executed per decision (0 = L, the whole macro-action)."""
+
+
+@dataclass
+class TrainConfig:
+    env: str = "hopper"
+    """hopper | walker2d | pen | door | hammer | relocate."""
+    dataset: str = "medium"
+    """medium | medium-replay | medium-expert (pooled, built by collect.py if missing),
+    a Minari id under --data-dir, or a path to a D4RL .hdf5 / 1R2R .pkl file."""
+    data_size: int = data.DEFAULT_SIZE
+    """Transitions of our pooled dataset (collect.py --size): 1M (D4RL's scale) or smaller."""
+    preset: str = "cpu"
+    """paper (the App. table, for a GPU) | cpu (2 cores, under an hour) | tiny (tests)."""
+    exp_name: str = "itap"
+    seed: int = 0
+    seeds: int = 1
+    """Train and evaluate this many seeds (seed, seed+1, ...) and aggregate (paper: 3)."""
+    pomdp: bool = False
+    """Mask the Adroit observations (App. "Adroit as a POMDP") in the data and the env."""
+    macro_len: int = 3
+    """L (paper: 3), for the RQ-VAE and the planner."""
+    context_len: int = 6
+    """c (paper: 6), for the RQ-VAE and the prior; changing it trains a new model."""
+    gamma: float = 0.99
+    """Discount of the returns in the tokens and of the planner's backup."""
+    absorbing: bool = True
+    """Terminations are absorbing: the token after a fall is a training target with zero
+    return (DESIGN.md); --no-absorbing leaves it unsupervised padding, like a truncation."""
+    val_frac: float = 0.05
+    """Episodes held out for validation losses."""
+    data_dir: str = "data"
+    run_dir: str = "runs"
+    resume: str = ""
+    """A run directory to continue from its last checkpoints."""
+    device: str = "auto"
+    """auto (cuda if available) | cpu | cuda."""
+    threads: int = 0
+    """torch CPU threads (0 = torch's default)."""
+    log_every: int = 50
+    val_every: int = 500
+    ckpt_every: int = 500
+    skip_eval: bool = False
+    """Only train; evaluate later with evaluate.py."""
+    rqvae: rqvae.RQVAEConfig = field(default_factory=rqvae.RQVAEConfig)
+    prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
+    planner: mcts.PlannerConfig = field(default_factory=mcts.PlannerConfig)
+    stage1: StageConfig = field(default_factory=StageConfig)
+    stage2: StageConfig = field(default_factory=StageConfig)
+    eval: EvalSettings = field(default_factory=EvalSettings)
+
+
+TRAIN_PRESETS = {
+    # App. table: lr 1e-4, batch 512; the paper trains ~6 h on an RTX 5090 (steps not given).
+    "paper": dict(stage1=dict(steps=100_000, batch_size=512, lr=1e-4, warmup=2000),
+                  stage2=dict(steps=100_000, batch_size=512, lr=1e-4, warmup=2000)),
+    # NOTE(deviation): 2 CPU cores allow a few thousand steps per stage, so the cpu preset
+    # uses a higher learning rate (3e-4) and batch 256 instead of 1e-4 and 512. 6000 steps,
+    # not 3000: at 3000 the search lost to H = 0 on Hopper medium, at 6000 it wins (README).
+    "cpu": dict(stage1=dict(steps=6000, batch_size=256, lr=3e-4, warmup=200),
+                stage2=dict(steps=6000, batch_size=256, lr=3e-4, warmup=200)),
+    "tiny": dict(stage1=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),
+                 stage2=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),
+                 eval=dict(episodes=1, max_steps=30), log_every=10, val_every=15,
+                 ckpt_every=15),
+}  # fmt: skip
+
+
+def preset_config(preset: str, env: str) -> TrainConfig:
+    """The defaults a preset stands for (CLI flags then override any field)."""
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(TRAIN_PRESETS)}")
+    envs.get_spec(env)
+    stage = preset
+    if preset == "paper" and env in envs.ADROIT:
+        stage = "paper-adroit"
+    p = TRAIN_PRESETS[preset]
+    cfg = TrainConfig(
+        env=env,
+        preset=preset,
+        rqvae=rqvae.RQVAEConfig(**rqvae.RQVAE_PRESETS[stage]),
+        prior=prior.PriorConfig(**prior.PRIOR_PRESETS[stage]),
+        planner=mcts.PlannerConfig(**mcts.PLANNER_PRESETS[stage]),
+        stage1=StageConfig(**p["stage1"]),
+        stage2=StageConfig(**p["stage2"]),
+        eval=EvalSettings(**p.get("eval", {})),
+        **{k: v for k, v in p.items() if k not in ("stage1", "stage2", "eval")},
+    )
+    if env in envs.ADROIT and preset != "tiny":
+        cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
+    return sync(cfg)
+
+
+# --------------------------------------------------------------------------- derived sizes
+
+DERIVED = {
+    "rqvae.obs-dim": "the dataset",
+    "rqvae.act-dim": "the dataset",
+    "rqvae.macro-len": "--macro-len",
+    "rqvae.context-len": "--context-len",
+    "prior.obs-dim": "the dataset",
+    "prior.context-len": "--context-len",
+    "prior.codebook-size": "--rqvae.codebook-size",
+    "prior.depth": "--rqvae.depth",
+    "planner.macro-len": "--macro-len",
+    "planner.gamma": "--gamma",
+}
+"""Stage-config fields that one source sets for all stages: ``--help`` lists them, but they
+are not flags of their own."""
+
+
+def reject_derived(argv, source: dict[str, str] | None = None) -> None:
+    """One clear error for a flag in ``DERIVED`` (``source`` may say where it comes from
+    instead, e.g. "the checkpoint" for ``evaluate.py``)."""
+    source = source or DERIVED
+    for arg in argv:
+        name = arg.split("=")[0].removeprefix("--").replace("_", "-")
+        if arg.startswith("--") and name in source:
+            raise ValueError(
+                f"--{name} is not a setting of its own: it comes from {source[name]}"
+                + (f"; pass {source[name]} instead" if source[name].startswith("--") else "")
+            )
+
+
+def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = None):
+    """Copy the shared sizes into the stage configs: observation and action sizes from the
+    data (the env's when not given), the rest from the top-level flags. -> cfg."""
+    spec = envs.get_spec(cfg.env)
+    obs_dim, act_dim = obs_dim or spec.obs_dim, act_dim or spec.act_dim
+    cfg.rqvae = dataclasses.replace(
+        cfg.rqvae,
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        macro_len=cfg.macro_len,
+        context_len=cfg.context_len,
+    )
+    cfg.prior = dataclasses.replace(
+        cfg.prior,
+        obs_dim=obs_dim,
+        context_len=cfg.context_len,
+        codebook_size=cfg.rqvae.codebook_size,
+        depth=cfg.rqvae.depth,
+    )
+    cfg.planner = dataclasses.replace(cfg.planner, macro_len=cfg.macro_len, gamma=cfg.gamma)
+    return cfg
+
+
+# --------------------------------------------------------------------------- config.json
+
+
+def from_dict(cls, d, where: str):
+    """A dataclass from its ``asdict`` (JSON lists back to tuples, sections recursively);
+    a missing or unknown field is one clear error naming ``where``."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a section of settings, found {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    missing, unknown = [n for n in names if n not in d], [k for k in d if k not in names]
+    if missing or unknown:
+        what = "; ".join(
+            f"{label} {', '.join(repr(k) for k in keys)}"
+            for label, keys in (("no", missing), ("unknown", unknown))
+            if keys
+        )
+        raise ValueError(
+            f"{where}: {what}. It was written by another version of train.py; "
+            "retrain with this one (or add the settings by hand)"
+        )
+    kw = {}
+    for k, v in d.items():
+        t = hints[k]
+        if dataclasses.is_dataclass(t):
+            kw[k] = from_dict(t, v, f"{where} [{k}]")
+        elif typing.get_origin(t) is tuple:
+            kw[k] = tuple(v)
+        else:
+            kw[k] = v
+    return cls(**kw)
+
+
+def save_config(cfg: TrainConfig, run: Path) -> None:
+    tmp = Path(run) / "config.json.tmp"
+    tmp.write_text(json.dumps(asdict(cfg), indent=1))
+    os.replace(tmp, Path(run) / "config.json")
+
+
+def load_config(run: str | Path) -> TrainConfig:
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {run} a run directory of train.py?")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); is it truncated?") from None
+    return from_dict(TrainConfig, d, str(path))
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def versions() -> dict:
+    import gymnasium
+
+    return {
+        "torch": str(torch.__version__),
+        "numpy": np.__version__,
+        "gymnasium": gymnasium.__version__,
+    }
+
+
+def save_stage(path: Path, model, opt, step: int, done: bool, cfg: TrainConfig, rng, gen, **extra):
+    """A stage checkpoint, atomically: weights and config, optimizer, step, the run's config,
+    library versions, the numpy / torch RNG streams (so a resumed run is bit-identical)."""
+    state = {
+        "model": model.checkpoint(),
+        "optimizer": opt.state_dict(),
+        "step": step,
+        "done": done,
+        "train_config": asdict(cfg),
+        "versions": versions(),
+        "rng": {
+            "numpy": rng.bit_generator.state,
+            "generator": gen.get_state(),
+            "torch": torch.get_rng_state(),
+        },
+        **extra,
+    }
+    data.atomic_save(state, path)
+
+
+def load_stage(path: Path, device="cpu", finished: bool = False) -> dict:
+    """A checkpoint of ``save_stage``; with ``finished``, a partial one is a clear error."""
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except (RuntimeError, EOFError, OSError) as e:
+        raise ValueError(f"{path}: not a readable checkpoint ({e}); is it truncated?") from None
+    if finished and not ck.get("done"):
+        run = Path(path).parent
+        raise ValueError(
+            f"{path} is a partial checkpoint; finish it with `python train.py --resume {run}`"
+        )
+    return ck
+
+
+def device_of(name: str) -> str:
+    """``auto`` -> ``cuda`` where a GPU exists, else ``cpu``; other names pass through."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+@dataclass
+class Run:
+    """A finished run, loaded: the planner's model, the token normalizer, the config."""
+
+    path: Path
+    model: prior.LatentModel
+    norm: data.Normalizer
+    cfg: TrainConfig
+
+
+def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
+    run = Path(run_dir)
+    for f in ("config.json", "rqvae.pt", "prior.pt"):
+        if not (run / f).is_file():
+            raise FileNotFoundError(f"{run / f} is missing; is {run} a finished train.py run?")
+    cfg = load_config(run)
+    rq_ck = load_stage(run / "rqvae.pt", device, finished=True)
+    pr_ck = load_stage(run / "prior.pt", device, finished=True)
+    rq = rqvae.RQVAE.from_checkpoint(rq_ck["model"], cfg.rqvae).to(device)
+    pr = prior.Prior.from_checkpoint(pr_ck["model"], cfg.prior).to(device)
+    norm = data.Normalizer.from_state_dict(rq_ck["normalizer"])
+    return Run(run, prior.LatentModel(rq, pr), norm, cfg)
+
+
+# --------------------------------------------------------------------------- data
+
+
+def load_episodes(cfg: TrainConfig) -> list[data.Episode]:
+    """The run's dataset, built by collect.py first when it is one of ours and not on disk;
+    checked against the env, POMDP-masked with ``cfg.pomdp``."""
+    try:
+        episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir, cfg.data_size)
+    except FileNotFoundError:
+        if cfg.dataset not in collect.DATASETS:
+            raise
+        print(f"no {cfg.dataset} dataset for {cfg.env} in {cfg.data_dir}: building it")
+        collect.build_datasets(
+            collect.CollectConfig(
+                env=cfg.env,
+                dataset=cfg.dataset,
+                data_dir=cfg.data_dir,
+                size=cfg.data_size,
+                seed=0,
+            )
+        )
+        episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir, cfg.data_size)
+    envs.check_obs_dim(cfg.env, episodes[0].observations.shape[-1])
+    spec = envs.get_spec(cfg.env)
+    if episodes[0].actions.shape[-1] != spec.act_dim:
+        raise ValueError(
+            f"dataset actions have size {episodes[0].actions.shape[-1]}, but "
+            f"{cfg.env} has {spec.act_dim}; pass the --env it was made for"
+        )
+    if cfg.pomdp:
+        # NOTE(deviation): the paper masks "at evaluation time"; we mask the training data
+        # the same way, so the model never sees channels the agent will not have.
+        for ep in episodes:
+            ep.observations = envs.mask_observations(cfg.env, ep.observations)
+    return episodes
