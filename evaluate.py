@@ -30,6 +30,7 @@ import tyro
 from tqdm import tqdm
 
 import config
+import data
 import envs
 import mcts
 from config import EvalSettings
@@ -98,10 +99,10 @@ class History:
         return running, term
 
 
-def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float):
-    """Context tokens at times ``t - cL .. t - L`` of the episodes ``live`` -> tokens in env
-    units ``(R, c, F)`` (G = 0: it is masked anyway) and pad ``(R, c)`` (times before the
-    episode start), laid out as ``data.ChunkSampler`` lays out a chunk's context."""
+def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, norm):
+    """Context tokens at times ``t - cL .. t - L`` of the episodes ``live``, normalized with
+    ``norm`` and zero at pads, as ``data.ChunkSampler`` lays out a chunk's context (G = 0: the
+    encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start)."""
     obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
     R, _, o = obs.shape
     a = act.shape[-1]
@@ -116,6 +117,9 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float):
         tokens[:, j, 1] = rew[:, s : s + L] @ disc
         tokens[:, j, 2 : 2 + o] = obs[:, s]
         tokens[:, j, 2 + o :] = act[:, s : s + L].reshape(R, -1)
+    tokens = norm.normalize(tokens)
+    tokens[pad] = 0.0
+    tokens[..., data.G_IDX] = 0.0
     return tokens, pad
 
 
@@ -136,9 +140,8 @@ def decide(run: config.Run, hist: History, live, t: int, planner, generators) ->
     chosen stack with its decoded macro-action (``plan.actions`` ``(R, L, act_dim)``)."""
     rq, cfg = run.model.rq, run.cfg
     dev = rq.codebook.device
-    tok, pad = context_tokens(hist, live, t, cfg.macro_len, cfg.context_len, cfg.gamma)
-    tok = run.norm.normalize(tok)
-    tok[pad] = 0.0
+    L, c = cfg.macro_len, cfg.context_len
+    tok, pad = context_tokens(hist, live, t, L, c, cfg.gamma, run.norm)
     pad = torch.from_numpy(pad).to(dev)
     codes = rq.encode(torch.from_numpy(tok).to(dev), pad)
     obs = torch.from_numpy(hist.obs[live, t]).to(dev)

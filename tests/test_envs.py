@@ -62,11 +62,25 @@ def test_pomdp_masks_exactly_the_listed_indices(name):
     np.testing.assert_array_equal(envs.mask_observations(name, full[None])[0], masked)
 
 
-def test_paper_masks():
-    assert envs.ENVS["pen"].pomdp_mask == (36, 37, 39, 40, 42, 43)
-    assert envs.ENVS["relocate"].pomdp_mask == tuple(range(30, 39))
-    assert envs.ENVS["door"].pomdp_mask == (27, 28, 32, 33, 34, 35, 36, 37, 38)
-    assert envs.ENVS["hammer"].pomdp_mask == (43, 44, 45)
+@pytest.mark.parametrize("name", envs.ADROIT)
+def test_masked_channels_carry_information_only_in_the_full_env(name):
+    """The privileged channels hold values (most of them nonzero, some moving across resets and
+    steps) in the v1 env, and the POMDP env gives exactly zero there: the mask hides
+    information that is really in the observation. (Hammer's nail depth stays 0 until hit.)"""
+    idx = list(envs.get_spec(name).pomdp_mask)
+    rng = np.random.default_rng(0)
+    full, masked = [], []
+    for seed in range(3):
+        a, b = envs.make_env(name, seed=seed), envs.make_env(name, pomdp=True, seed=seed)
+        full.append(a.reset(seed=seed)[0])
+        masked.append(b.reset(seed=seed)[0])
+        for _ in range(10):
+            act = rng.uniform(-1, 1, a.action_space.shape)
+            full.append(a.step(act)[0])
+            masked.append(b.step(act)[0])
+    full, masked = np.array(full)[:, idx], np.array(masked)[:, idx]
+    assert (full != 0).any(0).mean() >= 0.5 and (full.std(0) > 1e-6).any()
+    assert np.all(masked == 0)
 
 
 def test_horizons():
@@ -100,16 +114,29 @@ def test_clear_errors():
     assert envs.parse_regime("hopper", "3.75") == 3.75
 
 
+def timelimit(env):
+    while not hasattr(env, "_elapsed_steps"):
+        env = env.env
+    return env
+
+
 def test_env_batch_stops_finished_slots():
-    batch = envs.EnvBatch("hopper", [0.0, 5.0])
-    obs = batch.reset([1, 2])
-    assert obs.shape == (2, 11)
-    total = 0
-    while not batch.done.all():
-        o, r, term, trunc = batch.step(np.ones((2, 3)))  # falls over quickly
-        total += 1
-        assert o is not batch.obs  # a fresh array every step
-    assert total < 1000
+    batch = envs.EnvBatch("hopper", [0.0, 0.0])
+    assert batch.reset([1, 2]).shape == (2, 11)
+    act = np.array([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]])  # slot 0 falls over within ~25 steps
+    steps = 0
+    while not batch.done[0]:
+        o, r, term, trunc = batch.step(act)
+        steps += 1
+    assert term[0] and not batch.done[1] and steps < 100
+    last, elapsed = o[0].copy(), timelimit(batch.envs[0])._elapsed_steps
+    for _ in range(5):
+        o2, r, term, trunc = batch.step(act)
+        # the finished slot is not stepped: same observation, no reward, no new end signal
+        np.testing.assert_array_equal(o2[0], last)
+        assert r[0] == 0 and not term[0] and not trunc[0]
+    assert timelimit(batch.envs[0])._elapsed_steps == elapsed
+    assert timelimit(batch.envs[1])._elapsed_steps == steps + 5  # the other slot went on
 
 
 def test_clone_env_steps_identically():

@@ -14,12 +14,13 @@ class Fake:
         self.value = torch.as_tensor(value, dtype=torch.float64)
         self.logp = torch.zeros_like(self.value) if logp is None else torch.as_tensor(logp).double()
         self.K, self.next_scale = K, next_scale
-        self.calls = []
+        self.calls, self.nodes = [], []
 
     def _v(self, k):
         return self.value[k % len(self.value)].float()
 
     def node(self, obs, ctx, pad):
+        self.nodes.append((ctx.clone(), pad.clone()))
         return {"obs": obs}
 
     def sample(self, node, n_coarse, n_complete, u, temperature, top):
@@ -78,8 +79,30 @@ def test_node_counts_and_keeping():
         kept_scores = model._v(kept[r])
         dropped = [s for k, s in zip(cand[r], scores[r]) if k not in kept[r]]
         assert min(kept_scores) >= max(dropped)
-    # every node's context slides: the child's last context stack is its edge
     assert (tree.parent[:, tree.level == 2] >= 1).all()
+
+
+def test_the_context_slides_inside_the_tree():
+    """A child's context is its parent's shifted by one plus the edge's stack (and its pad
+    shifted likewise): (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")."""
+    model = Fake(np.random.default_rng(0).normal(size=997))
+    R, c = 2, 3
+    ctx = torch.randint(0, 50, (R, c, 1))
+    pad = torch.tensor([[True, True, False], [False, False, False]])
+    tree = mcts.build_tree(model, torch.zeros(R, 2), ctx, pad, cfg(), gens([0, 1]))
+    assert len(model.nodes) == 3  # H = 3 levels: the root, then its children, grandchildren
+    for h in (1, 2):  # the nodes of level h + 1 are the kept children of level h
+        parent_ctx, parent_pad = model.nodes[h - 1]
+        child_ctx, child_pad = model.nodes[h]
+        W = parent_ctx.shape[0] // R
+        K = child_ctx.shape[0] // (R * W)
+        p_ctx = parent_ctx.reshape(R, W, 1, c, 1).expand(-1, -1, K, -1, -1).reshape(R, -1, c, 1)
+        p_pad = parent_pad.reshape(R, W, 1, c).expand(-1, -1, K, -1).reshape(R, -1, c)
+        edges = torch.from_numpy(tree.stack[:, tree.level == h])  # (R, W*K, 1)
+        child_ctx, child_pad = child_ctx.reshape(R, -1, c, 1), child_pad.reshape(R, -1, c)
+        assert torch.equal(child_ctx[:, :, :-1], p_ctx[:, :, 1:])
+        assert torch.equal(child_ctx[:, :, -1], edges)
+        assert torch.equal(child_pad[:, :, :-1], p_pad[:, :, 1:]) and not child_pad[..., -1].any()
 
 
 def test_duplicates_merged_before_keeping():

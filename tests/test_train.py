@@ -167,3 +167,28 @@ def test_seeds_are_aggregated(tiny_data, tmp_path):
     assert len(runs) == 2 and runs[0] != runs[1]
     agg = json.loads((tmp_path / "hopper__itap__seeds0-1/results.json").read_text())
     assert agg["settings"]["default"]["per_regime"]["0.0"]["n"] == 2
+
+
+def test_the_agent_builds_its_context_as_training_chunks_do():
+    """The seam between training and acting: the context tokens ``evaluate.decide`` encodes
+    at step t of an episode equal the context of ``ChunkSampler.chunk_at`` at t (left pads and
+    the encoder's return masking included), at offsets that are and are not multiples of L."""
+    torch.manual_seed(0)
+    ep = collect.rollout("hopper", [collect.Actor(11, 3, hidden=16)], [2.5], None, 1, 1, seed=3)
+    L, c, g = 3, 4, 0.99
+    sampler = data.ChunkSampler(ep, L, c, g)
+    T = len(ep[0])
+    pad_to = lambda x, n: np.concatenate([x, np.zeros((n, *x.shape[1:]), x.dtype)])
+    hist = evaluate.History(ep[0].observations[None], pad_to(ep[0].actions, L)[None],
+                            pad_to(ep[0].rewards.astype(np.float64), L)[None])  # fmt: skip
+    for t in (0, 2, 7, 12, 13, T - 1):
+        tok, pad = evaluate.context_tokens(hist, [0], t, L, c, g, sampler.normalizer)
+        ch = sampler.chunk_at(np.array([0]), np.array([t]))
+        np.testing.assert_array_equal(pad, ch.pad[:, :c].numpy())
+        torch.testing.assert_close(
+            data.mask_returns(torch.from_numpy(tok), c),
+            data.mask_returns(ch.tokens[:, :c], c),
+            atol=1e-5,
+            rtol=1e-5,
+        )
+        assert pad.sum() == c - min(c, t // L)  # a context token needs a whole macro step
