@@ -108,6 +108,9 @@ class TrainConfig:
     ckpt_every: int = 500
     skip_eval: bool = False
     """Only train; evaluate later with evaluate.py."""
+    stop_after: int = 0
+    """Stop a stage at this step with a resumable checkpoint (time-limited jobs; 0 = never);
+    `--resume` then trains to the end."""
     rqvae: rqvae.RQVAEConfig = field(default_factory=rqvae.RQVAEConfig)
     prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
     planner: mcts.PlannerConfig = field(default_factory=mcts.PlannerConfig)
@@ -274,9 +277,19 @@ def versions() -> dict:
     }
 
 
-def save_stage(path: Path, model, opt, step: int, done: bool, cfg: TrainConfig, rng, gen, **extra):
+def rng_state(rng: np.random.Generator, gen: torch.Generator) -> dict:
+    """This process's random streams: batches (numpy), restarts (torch), dropout (global)."""
+    return {
+        "numpy": rng.bit_generator.state,
+        "generator": gen.get_state(),
+        "torch": torch.get_rng_state(),
+    }
+
+
+def save_stage(path: Path, model, opt, step: int, done: bool, cfg: TrainConfig, rngs, **extra):
     """A stage checkpoint, atomically: weights and config, optimizer, step, the run's config,
-    library versions, the numpy / torch RNG streams (so a resumed run is bit-identical)."""
+    library versions, and ``rngs`` (one ``rng_state`` per torchrun rank) so that a resumed
+    run is bit-identical."""
     state = {
         "model": model.checkpoint(),
         "optimizer": opt.state_dict(),
@@ -284,11 +297,7 @@ def save_stage(path: Path, model, opt, step: int, done: bool, cfg: TrainConfig, 
         "done": done,
         "train_config": asdict(cfg),
         "versions": versions(),
-        "rng": {
-            "numpy": rng.bit_generator.state,
-            "generator": gen.get_state(),
-            "torch": torch.get_rng_state(),
-        },
+        "rng": list(rngs),
         **extra,
     }
     data.atomic_save(state, path)

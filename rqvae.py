@@ -7,7 +7,9 @@ Paper: Sec. 2 "Residual-Quantized Variational Autoencoder", Sec. 3.1 "Tokens and
   last two tokens) to per-token features ``z``.
 * ``residual_quantize``: ``k_l = argmin_k ||r^(l-1) - e_k||``, ``r^(l) = r^(l-1) - e_{k_l}``,
   one codebook shared across depths, straight-through gradient; the codebook is learned by
-  EMA with Laplace smoothing, dead codes restart from current residuals.
+  EMA with Laplace smoothing, dead codes restart from current residuals. Under ``torchrun``
+  the EMA statistics are summed over ranks and restarts come from rank 0, so every rank
+  holds the same codebook.
 * A causal Transformer decoder reads ``z_hat^(D)`` of every token plus the current observation
   ``o_{t_b}`` (a linear adapter) and reconstructs every field of every token.
 * ``rqvae_loss`` = sum_tau alpha_tau ||x_hat_tau - x_tau||^2
@@ -24,6 +26,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
@@ -164,11 +167,28 @@ def ema_update(codebook, cluster_size, embed_sum, residuals, codes, valid, decay
     flat_r = residuals[:, valid].reshape(-1, codebook.shape[1])
     flat_k = codes[:, valid].reshape(-1)
     onehot = F.one_hot(flat_k, K).type(flat_r.dtype)  # (N*D, K)
-    cluster_size.mul_(decay).add_(onehot.sum(0), alpha=1 - decay)
-    embed_sum.mul_(decay).add_(onehot.t() @ flat_r, alpha=1 - decay)
+    counts, sums = onehot.sum(0), onehot.t() @ flat_r
+    if distributed():  # one EMA step over the tokens of all ranks: the codebooks stay equal
+        dist.all_reduce(counts)
+        dist.all_reduce(sums)
+    cluster_size.mul_(decay).add_(counts, alpha=1 - decay)
+    embed_sum.mul_(decay).add_(sums, alpha=1 - decay)
     n = cluster_size.sum()
     smoothed = (cluster_size + eps) / (n + K * eps) * n
     codebook.copy_(embed_sum / smoothed.unsqueeze(1))
+
+
+def distributed() -> bool:
+    """True inside a multi-process ``torchrun`` job (``torch.distributed`` initialized)."""
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def sync_from_rank0(*buffers: torch.Tensor) -> None:
+    """Under torchrun, rank 0's values of ``buffers`` everywhere (no-op otherwise): the
+    initial codebook and the dead-code restarts are decided once, on rank 0."""
+    if distributed():
+        for b in buffers:
+            dist.broadcast(b, 0)
 
 
 def restart_dead_codes(codebook, cluster_size, embed_sum, residuals, threshold, generator=None):
@@ -339,6 +359,8 @@ class RQVAE(nn.Module):
                     cfg.ema_decay,
                     cfg.laplace_eps,
                 )
+                # the EMA counts are equal on every rank, so all ranks agree on the dead set
+                any_dead = bool((self.cluster_size < cfg.dead_threshold).any())
                 restarted = restart_dead_codes(
                     self.codebook,
                     self.cluster_size,
@@ -347,6 +369,8 @@ class RQVAE(nn.Module):
                     cfg.dead_threshold,
                     generator,
                 )
+                if any_dead:  # rank 0's residuals replace them everywhere
+                    sync_from_rank0(self.codebook, self.cluster_size, self.embed_sum)
         z_q = straight_through(z, partial[-1])
         x_hat, _ = self.decode_z(z_q, pad, self.current_obs(tokens))
         loss, logs = rqvae_loss(
@@ -365,6 +389,7 @@ class RQVAE(nn.Module):
         self.embed_sum.copy_(self.codebook)
         self.cluster_size.fill_(1.0)
         self.initialized.fill_(True)
+        sync_from_rank0(self.codebook, self.embed_sum)
 
     # -- the planner's API (normalized inputs in, env units out where stated) ---------------
 

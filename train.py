@@ -17,14 +17,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
+import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import tyro
 from tqdm import tqdm
 
@@ -64,9 +68,10 @@ def lr_at(step: int, s: StageConfig) -> float:
 STAGES = ("rqvae", "prior")
 
 
-def stage_rngs(seed: int, stage: str) -> tuple[np.random.Generator, torch.Generator]:
-    """Independent numpy (batches) and torch (codebook restarts) streams for each stage."""
-    ss = np.random.SeedSequence([seed, STAGES.index(stage)])
+def stage_rngs(seed: int, stage: str, rank: int = 0) -> tuple[np.random.Generator, torch.Generator]:
+    """Independent numpy (batches) and torch (codebook restarts) streams for each stage and
+    each torchrun rank."""
+    ss = np.random.SeedSequence([seed, STAGES.index(stage), rank])
     rng_seq, torch_seq = ss.spawn(2)
     gen = torch.Generator().manual_seed(int(torch_seq.generate_state(1, np.uint64)[0] >> 1))
     return np.random.default_rng(rng_seq), gen
@@ -102,6 +107,10 @@ class Logger:
 # --------------------------------------------------------------------------- stages
 
 
+class Stopped(Exception):
+    """Raised by ``--stop-after``: the stage saved a resumable checkpoint and stopped."""
+
+
 def train_stage(
     name,
     model,
@@ -110,49 +119,72 @@ def train_stage(
     s: StageConfig,
     cfg: TrainConfig,
     run: Path,
-    logger: Logger,
+    logger: Logger | None,
     extra: dict,
     device,
+    ranks: Ranks,
 ) -> None:
     """The loop shared by both stages: AdamW, schedule, clipping, logs, validation,
-    periodic atomic checkpoints with RNG state, and resume from ``run/{name}.pt``."""
+    periodic atomic checkpoints with every rank's RNG state, resume from ``run/{name}.pt``.
+
+    Under torchrun the model is wrapped in DistributedDataParallel (gradients averaged over
+    ranks; ``step_fn(net, ...)`` gets the wrapper), each rank draws its own batches, and only
+    rank 0 logs, validates and writes. At the end every rank's parameters and buffers must
+    hash the same (the fingerprints go into the checkpoint)."""
     path = run / f"{name}.pt"
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(param_groups(model, s.weight_decay), lr=s.lr, betas=(0.9, 0.95))
-    rng, gen = stage_rngs(cfg.seed, name)
+    rng, gen = stage_rngs(cfg.seed, name, ranks.rank)
     step = 0
+    say = print if ranks.main else (lambda *a, **k: None)
     if path.is_file():
         ck = config.load_stage(path, device)
         model.load_state_dict(ck["model"]["model"])
         if ck.get("done"):
-            print(f"{name}: already trained ({ck['step']} steps), skipping")
+            say(f"{name}: already trained ({ck['step']} steps), skipping")
             return
         opt.load_state_dict(ck["optimizer"])
-        rng.bit_generator.state = ck["rng"]["numpy"]
-        gen.set_state(ck["rng"]["generator"])
-        torch.set_rng_state(ck["rng"]["torch"])
+        states = ck["rng"]
+        if len(states) != ranks.world:
+            raise ValueError(
+                f"{path} was written by {len(states)} process(es); resume it with as many "
+                f"(got {ranks.world})"
+            )
+        rng.bit_generator.state = states[ranks.rank]["numpy"]
+        gen.set_state(states[ranks.rank]["generator"])
+        torch.set_rng_state(states[ranks.rank]["torch"])
         step = ck["step"]
-        print(f"{name}: resuming at step {step}")
-    save = lambda done: config.save_stage(path, model, opt, step, done, cfg, rng, gen, **extra)
+        say(f"{name}: resuming at step {step}")
+    net = model
+    if ranks.world > 1:  # params and buffers start as rank 0's; codebook sync: rqvae.py
+        ids = [device] if str(device).startswith("cuda") else None
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=ids, forward_sync_buffers=False
+        )
 
-    bar = tqdm(total=s.steps, initial=step, desc=name, unit="step")
+    def save(done: bool, **more):
+        states = ranks.gather(config.rng_state(rng, gen))  # a collective: every rank calls it
+        if ranks.main:
+            config.save_stage(path, model, opt, step, done, cfg, states, **extra, **more)
+
+    bar = tqdm(total=s.steps, initial=step, desc=name, unit="step", disable=not ranks.main)
     t0 = time.time()
     while step < s.steps:
         model.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(step, s)
-        loss, logs = step_fn(rng, gen, s.batch_size)
+        loss, logs = step_fn(net, rng, gen, s.batch_size)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         logs["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, s.grad_clip)
         opt.step()
         step += 1
         bar.update()
-        if step % cfg.log_every == 0 or step == s.steps:
+        if ranks.main and (step % cfg.log_every == 0 or step == s.steps):
             logs["lr"] = opt.param_groups[0]["lr"]
             logger.log(f"{name}/train", logs, step)
             bar.set_postfix(loss=f"{loss.item():.4f}")
-        if step % cfg.val_every == 0 or step == s.steps:
+        if ranks.main and (step % cfg.val_every == 0 or step == s.steps):
             model.eval()
             with torch.no_grad():
                 val = val_fn()
@@ -168,21 +200,88 @@ def train_stage(
             )
         if step % cfg.ckpt_every == 0 and step < s.steps:
             save(False)
+        if step == cfg.stop_after and step < s.steps:
+            save(False)
+            raise Stopped(
+                f"{name} stopped at step {step} (--stop-after); continue with "
+                f"`python train.py --resume {run}`"
+            )
     bar.close()
-    save(True)
+    prints = ranks.gather(fingerprint(model))
+    if len(set(prints)) > 1:
+        raise RuntimeError(f"{name}: the ranks' parameters or codebooks diverged: {prints}")
+    save(True, fingerprints=prints)
 
 
-def train_one(cfg: TrainConfig) -> Path:
+def fingerprint(model: torch.nn.Module) -> str:
+    """SHA-256 of every parameter and buffer (bit-exact: ranks in sync hash the same)."""
+    return fingerprint_state(model.state_dict())
+
+
+def fingerprint_state(state: dict) -> str:
+    h = hashlib.sha256()
+    for k, v in state.items():
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+@dataclass
+class Ranks:
+    """Where this process stands in a torchrun job; rank 0 of 1 in a plain run."""
+
+    rank: int = 0
+    world: int = 1
+    local: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def gather(self, obj) -> list:
+        """``obj`` of every rank, in rank order (a collective under torchrun)."""
+        if self.world == 1:
+            return [obj]
+        out = [None] * self.world
+        dist.all_gather_object(out, obj)
+        return out
+
+    def share(self, obj):
+        """Rank 0's ``obj`` on every rank."""
+        if self.world == 1:
+            return obj
+        box = [obj]
+        dist.broadcast_object_list(box, 0)
+        return box[0]
+
+
+def init_ranks(device: str) -> tuple[Ranks, str]:
+    """Join the torchrun job if there is one (``WORLD_SIZE`` > 1): NCCL on CUDA, one GPU per
+    process (``LOCAL_RANK``), gloo on CPU. A plain ``python train.py`` initializes nothing."""
+    device = config.device_of(device)
+    if int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        return Ranks(), device
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        device = f"cuda:{local}"
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return Ranks(dist.get_rank(), dist.get_world_size(), local), device
+
+
+def train_one(cfg: TrainConfig, ranks: Ranks | None = None, device=None) -> Path:
     """Train one seed on its dataset; returns the run directory."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    return fit(cfg, config.load_episodes(cfg))
+    return fit(cfg, config.load_episodes(cfg), ranks, device)
 
 
-def fit(cfg: TrainConfig, episodes: list[data.Episode]) -> Path:
+def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None) -> Path:
     """Both stages on ``episodes`` into a new run directory (or ``cfg.resume``)."""
-    device = config.device_of(cfg.device)
-    torch.manual_seed(cfg.seed)
+    ranks = ranks or Ranks()
+    device = device or config.device_of(cfg.device)
+    torch.manual_seed(cfg.seed + ranks.rank)  # dropout; the weights start as rank 0's
     config.sync(cfg, episodes[0].observations.shape[-1], episodes[0].actions.shape[-1])
     prior.check_compatible(cfg.prior, cfg.rqvae)
     train_eps, val_eps = data.split_episodes(episodes, cfg.val_frac, cfg.seed)
@@ -192,35 +291,36 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode]) -> Path:
     val_sampler = data.ChunkSampler(val_eps or train_eps, L, c, g, norm, cfg.absorbing)
     val_chunk = val_sampler.sample(2048, np.random.default_rng(12345))
     st = data.dataset_stats(episodes)
-    print(
-        f"{cfg.env} {cfg.dataset}: {st['episodes']} episodes, {st['transitions']} steps "
-        f"({len(train_eps)} train / {len(val_eps)} val episodes), device {device}"
-    )
-
-    run = (
-        Path(cfg.resume)
-        if cfg.resume
-        else (Path(cfg.run_dir) / f"{cfg.env}__{cfg.exp_name}__{cfg.seed}__{int(time.time())}")
-    )
-    run.mkdir(parents=True, exist_ok=True)
-    config.save_config(cfg, run)
-    logger = Logger(run)
+    if ranks.main:
+        print(
+            f"{cfg.env} {cfg.dataset}: {st['episodes']} episodes, {st['transitions']} steps "
+            f"({len(train_eps)} train / {len(val_eps)} val episodes), device {device}"
+            + (f", {ranks.world} processes (batch size per process)" if ranks.world > 1 else "")
+        )
+    name = f"{cfg.env}__{cfg.exp_name}__{cfg.seed}__{int(time.time())}"
+    run = Path(cfg.resume) if cfg.resume else Path(cfg.run_dir) / ranks.share(name)
+    logger = None
+    if ranks.main:  # rank 0 alone writes the run folder
+        run.mkdir(parents=True, exist_ok=True)
+        config.save_config(cfg, run)
+        logger = Logger(run)
     extra = {"normalizer": norm.state_dict(), "dataset": cfg.dataset}
     to = lambda ch: (ch.tokens.to(device), ch.pad.to(device), ch.valid.to(device))
+    stage = lambda *a: train_stage(*a, cfg, run, logger, extra, device, ranks)
 
     # stage 1: RQ-VAE
     rq = rqvae.RQVAE(cfg.rqvae, norm.mean, norm.std).to(device)
 
-    def rq_step(rng, gen, B):
+    def rq_step(net, rng, gen, B):
         tokens, pad, valid = to(sampler.sample(B, rng))
-        loss, logs, _, _ = rq(tokens, pad, valid, update_codebook=True, generator=gen)
+        loss, logs, _, _ = net(tokens, pad, valid, update_codebook=True, generator=gen)
         return loss, logs
 
     def rq_val():
         _, logs, _, _ = rq(*to(val_chunk))
         return logs
 
-    train_stage("rqvae", rq, rq_step, rq_val, cfg.stage1, cfg, run, logger, extra, device)
+    stage("rqvae", rq, rq_step, rq_val, cfg.stage1)
     rq.eval().requires_grad_(False)
 
     # stage 2: prior on the frozen RQ-VAE's codes
@@ -229,30 +329,20 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode]) -> Path:
     mean_o = torch.as_tensor(norm.mean[2 : 2 + o], device=device)
     std_o = torch.as_tensor(norm.std[2 : 2 + o], device=device)
 
-    def prior_batch(ch):
+    def prior_batch(ch, net=pr):
         tokens, pad, valid = to(ch)
         codes = rq.encode(tokens, pad)
         obs = tokens[:, c, 2 : 2 + o] * std_o + mean_o  # the current observation, env units
-        return prior.prior_nll(pr(codes, pad, obs), codes, valid & ~pad)
+        return prior.prior_nll(net(codes, pad, obs), codes, valid & ~pad)
 
-    def pr_step(rng, gen, B):
-        out = prior_batch(sampler.sample(B, rng))
+    def pr_step(net, rng, gen, B):
+        out = prior_batch(sampler.sample(B, rng), net)
         return out["nll"], out
 
     extra["rqvae_file"] = str(run / "rqvae.pt")
-    train_stage(
-        "prior",
-        pr,
-        pr_step,
-        lambda: prior_batch(val_chunk),
-        cfg.stage2,
-        cfg,
-        run,
-        logger,
-        extra,
-        device,
-    )
-    logger.tb.close()
+    stage("prior", pr, pr_step, lambda: prior_batch(val_chunk), cfg.stage2)
+    if logger:
+        logger.tb.close()
     return run
 
 
@@ -290,26 +380,40 @@ def resume_config(argv) -> TrainConfig:
             "drop those flags or start a new run"
         )
     cfg.resume, cfg.seeds = run, 1
+    if not any(a.startswith("--stop-after") for a in argv):
+        cfg.stop_after = 0  # a resumed run trains to the end unless told otherwise
     return cfg
 
 
 def main(cfg: TrainConfig) -> list[Path]:
     t0 = time.time()
+    ranks, device = init_ranks(cfg.device)
     runs = []
-    for i in range(max(1, cfg.seeds)):
-        one = dataclasses.replace(cfg, seed=cfg.seed + i)
-        run = train_one(one)
-        runs.append(run)
-        print(f"trained {run} in {(time.time() - t0) / 60:.1f} min")
-        if not cfg.skip_eval:
-            evaluate.evaluate(run, one.eval, device=config.device_of(cfg.device))
-    if not cfg.skip_eval and len(runs) > 1:
+    try:
+        for i in range(max(1, cfg.seeds)):
+            one = dataclasses.replace(cfg, seed=cfg.seed + i)
+            run = train_one(one, ranks, device)
+            runs.append(run)
+            if ranks.main:
+                print(f"trained {run} in {(time.time() - t0) / 60:.1f} min")
+            if not cfg.skip_eval and ranks.main:
+                evaluate.evaluate(run, one.eval, device=device)
+    except Stopped as e:
+        if ranks.main:
+            print(e)
+        return runs
+    finally:
+        if ranks.world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+    if not cfg.skip_eval and len(runs) > 1 and ranks.main:
         aggregate(
             runs,
             Path(cfg.run_dir) / f"{cfg.env}__{cfg.exp_name}__seeds{cfg.seed}-"
             f"{cfg.seed + len(runs) - 1}",
         )
-    print(f"done in {(time.time() - t0) / 60:.1f} min")
+    if ranks.main:
+        print(f"done in {(time.time() - t0) / 60:.1f} min")
     return runs
 
 

@@ -1,0 +1,83 @@
+"""torchrun: two gloo processes on the CPU train one run whose ranks stay bit-identical."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+
+import collect
+import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def d4rl_file(tmp_path_factory):
+    torch.manual_seed(0)
+    eps = collect.rollout("hopper", [collect.Actor(11, 3, hidden=16)], [0.0, 5.0], None, 4, 4, 0)
+    path = tmp_path_factory.mktemp("ddp") / "hopper.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.concatenate([e.observations[:-1] for e in eps])
+        f["next_observations"] = np.concatenate([e.observations[1:] for e in eps])
+        f["actions"] = np.concatenate([e.actions for e in eps])
+        f["rewards"] = np.concatenate([e.rewards for e in eps])
+        f["terminals"] = np.concatenate([e.terminations for e in eps])
+        f["timeouts"] = np.concatenate([e.truncations for e in eps])
+    return path
+
+
+def torchrun(*args):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+           "2", "train.py", *args]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    return r
+
+
+def tiny(d4rl_file, runs, *extra):
+    return ["--preset", "tiny", "--dataset", str(d4rl_file), "--skip-eval",
+            "--run-dir", str(runs), *extra]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def full_run(d4rl_file, tmp_path_factory):
+    runs = tmp_path_factory.mktemp("full")
+    torchrun(*tiny(d4rl_file, runs))
+    return runs
+
+
+def test_two_ranks_write_one_run_with_identical_parameters_and_codebooks(full_run):
+    (run,) = list(full_run.iterdir())  # exactly one run folder
+    for stage in ("rqvae", "prior"):
+        ck = torch.load(run / f"{stage}.pt", weights_only=True)
+        assert ck["done"] and len(ck["rng"]) == 2  # one random state per rank
+        a, b = ck["fingerprints"]  # every parameter and buffer (the codebook too), hashed
+        assert a == b == train.fingerprint_state(ck["model"]["model"])
+
+
+def test_a_resumed_two_process_run_continues_bit_identically(d4rl_file, full_run, tmp_path):
+    r = torchrun(*tiny(d4rl_file, tmp_path, "--stop-after", "15"))
+    (cut,) = list(tmp_path.iterdir())
+    assert "stopped at step 15" in r.stdout
+    ck = torch.load(cut / "rqvae.pt", weights_only=True)
+    assert not ck["done"] and ck["step"] == 15 and not (cut / "prior.pt").exists()
+    torchrun("--resume", str(cut))
+    (full,) = list(full_run.iterdir())
+    for stage in ("rqvae", "prior"):
+        got = torch.load(cut / f"{stage}.pt", weights_only=True)
+        ref = torch.load(full / f"{stage}.pt", weights_only=True)
+        assert got["done"] and got["fingerprints"] == ref["fingerprints"]
+
+
+def test_a_plain_run_initializes_nothing(d4rl_file, tmp_path):
+    run = train.main(train.parse(tiny(d4rl_file, tmp_path)))[0]
+    assert not dist.is_initialized()
+    ck = torch.load(run / "prior.pt", weights_only=True)
+    assert len(ck["rng"]) == 1 and len(ck["fingerprints"]) == 1
