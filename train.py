@@ -71,7 +71,7 @@ STAGES = ("rqvae", "prior")
 def stage_rngs(seed: int, stage: str, rank: int = 0) -> tuple[np.random.Generator, torch.Generator]:
     """Independent numpy (batches) and torch (codebook restarts) streams for each stage and
     each torchrun rank."""
-    ss = np.random.SeedSequence([seed, STAGES.index(stage), rank])
+    ss = np.random.SeedSequence([seed, STAGES.index(stage)] + ([rank] if rank else []))
     rng_seq, torch_seq = ss.spawn(2)
     gen = torch.Generator().manual_seed(int(torch_seq.generate_state(1, np.uint64)[0] >> 1))
     return np.random.default_rng(rng_seq), gen
