@@ -24,6 +24,7 @@ Shapes: ``R`` parallel envs, ``obs_dim``, ``act_dim``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -42,22 +43,27 @@ import envs
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 DATASETS = ("medium", "medium-replay", "medium-expert")
+ADROIT_DATASETS = ("expert", "cloned", "human")
 
 
 @dataclass
 class CollectConfig:
     env: str = "hopper"
-    """hopper | walker2d (the Stochastic MuJoCo tasks)."""
+    """hopper | walker2d (Stochastic MuJoCo) | pen | door | hammer | relocate (Adroit)."""
     dataset: str = "medium"
-    """medium | medium-replay | medium-expert | all."""
+    """medium | medium-replay | medium-expert | all (MuJoCo); expert | cloned | human (door
+    only) | all (Adroit)."""
     retrain: bool = False
     """Train new behavior policies with SAC (slow) instead of using the committed ones."""
     steps_per_regime: int = 120_000
     """SAC environment steps per training regime (--retrain)."""
     snapshot_every: int = 10_000
     """Keep an actor snapshot every this many steps per regime (--retrain)."""
-    size: int = 1_000_000
-    """Transitions per pooled dataset, split evenly over the regimes (D4RL: about 1M)."""
+    size: int = 0
+    """Transitions per dataset (0 = the default: 1M pooled Stochastic MuJoCo, a third per
+    regime; 200k for Adroit)."""
+    clone_steps: int = 5000
+    """Adroit cloned: behaviour-cloning steps (batch 256)."""
     num_envs: int = 32
     """Parallel envs during rollout."""
     eval_episodes: int = 5
@@ -155,7 +161,8 @@ def rollout(
     """Roll out each actor on every regime, ``num_envs`` episodes at a time, one batched call.
 
     Per (actor, regime) it collects either ``episodes`` whole episodes or episodes until
-    ``steps_per_actor`` transitions (the last episode is cut and marked truncated).
+    ``steps_per_actor`` transitions (the last episode is cut and marked truncated). An actor
+    is anything with ``act(obs (R, obs_dim), torch.Generator) -> (R, act_dim)``.
     """
     spec = envs.get_spec(name)
     episodes_out = []
@@ -202,6 +209,8 @@ def rollout(
                     regime=float(regime),
                 )
                 ep.truncations[-1] = not ep.terminations[-1]
+                if name in envs.ADROIT:
+                    ep.success = float(batch.success[i])
                 episodes_out.append(ep)
                 done_steps += L
                 done_eps += 1
@@ -257,17 +266,172 @@ def pick_snapshots(name: str, scores: dict) -> tuple[list[str], str, str]:
     return names, medium, expert
 
 
-def build_datasets(cfg: CollectConfig) -> dict:
-    """Roll out the committed snapshots and write the requested pooled datasets."""
+# --------------------------------------------------------------------------- Adroit
+
+
+class DapgPolicy:
+    """The DAPG expert policy of an Adroit task (``policies/{task}/dapg.npz``, from the public
+    repository aravindr93/hand_dapg, Apache-2.0; the policies D4RL rolled out for its Adroit
+    ``expert`` data), in numpy: a tanh MLP on normalized observations, then a Gaussian."""
+
+    def __init__(self, p: dict):
+        self.p = {k: np.asarray(v, np.float64) for k, v in p.items()}
+
+    @classmethod
+    def load(cls, task: str, policy_dir=POLICY_DIR) -> DapgPolicy:
+        path = Path(policy_dir) / task / "dapg.npz"
+        if not path.is_file():
+            raise FileNotFoundError(f"no DAPG policy {path}; restore the committed policies/")
+        with np.load(path) as f:
+            return cls(dict(f))
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """The mean action ``(R, act_dim)`` for observations ``(R, obs_dim)``."""
+        p = self.p
+        x = (np.asarray(obs, np.float64) - p["in_shift"]) / (p["in_scale"] + 1e-8)
+        x = np.tanh(x @ p["W0"].T + p["b0"])
+        x = np.tanh(x @ p["W1"].T + p["b1"])
+        return (x @ p["W2"].T + p["b2"]) * p["out_scale"] + p["out_shift"]
+
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
+        """D4RL's recipe: ``clip(mean + exp(log_std) * N(0, 1), -1, 1)``."""
+        mean = self.mean(obs)
+        eps = torch.randn(mean.shape, generator=generator, dtype=torch.float64).numpy()
+        return np.clip(mean + np.exp(self.p["log_std"]) * eps, -1.0, 1.0)
+
+
+class ClonedPolicy(nn.Module):
+    """Behaviour cloning (D4RL ``cloned``): an MLP mean fitted to demonstrations by MSE, and
+    a state-independent Gaussian whose std is the per-dimension residual of the fit."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, act_dim),
+        )  # fmt: skip
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("std", torch.ones(act_dim))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net((obs - self.obs_mean) / self.obs_std)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
+        mean = self(torch.as_tensor(obs, dtype=torch.float32))
+        eps = torch.randn(mean.shape, generator=generator)
+        return (mean + self.std * eps).clamp(-1, 1).numpy().astype(np.float64)
+
+
+def fit_clone(demos: list[data.Episode], steps: int, seed: int) -> ClonedPolicy:
+    """``ClonedPolicy`` fitted to the (observation, action) pairs of ``demos``."""
+    obs = torch.as_tensor(np.concatenate([e.observations[:-1] for e in demos]))
+    act = torch.as_tensor(np.concatenate([e.actions for e in demos]))
+    torch.manual_seed(seed)
+    pi = ClonedPolicy(obs.shape[1], act.shape[1])
+    pi.obs_mean.copy_(obs.mean(0))
+    pi.obs_std.copy_(obs.std(0).clamp(min=1e-3))
+    opt = torch.optim.Adam(pi.net.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in tqdm(range(steps), desc="behaviour cloning", unit="step"):
+        i = torch.randint(len(obs), (256,), generator=gen)
+        loss = (pi(obs[i]) - act[i]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        pi.std.copy_((pi(obs) - act).pow(2).mean(0).sqrt())
+    return pi
+
+
+def door_human_demos(policy_dir=POLICY_DIR) -> list[data.Episode]:
+    """The 25 human door demonstrations (``policies/door/human-demos.npz``, hand_dapg), with
+    rewards re-scored in this project's ``v1`` door env.
+
+    The recorded rewards come from the original ``door-v0`` env; the demos' initial states
+    are not stored, so the actions cannot be replayed. The v1 reward is a function of the
+    state after the step, which the next observation holds: palm-to-handle distance
+    (indices 35:38), hinge angle (28) and its bonuses; only the ``1e-5 |qvel|^2`` velocity
+    cost is left out (qvel is not observed). Each demo loses its last step, whose next
+    observation is unknown."""
+    with np.load(Path(policy_dir) / "door" / "human-demos.npz") as f:
+        obs, act, lengths = f["observations"], f["actions"], f["episode_lengths"]
+    episodes, start = [], 0
+    for n in lengths:
+        o, a = obs[start : start + n], act[start : start + n - 1]
+        start += n
+        hinge = o[1:, 28].astype(np.float64)
+        r = 0.1 * np.linalg.norm(o[1:, 35:38], axis=-1) - 0.1 * (hinge - 1.57) ** 2
+        r += 2.0 * (hinge > 0.2) + 8.0 * (hinge > 1.0) + 10.0 * (hinge > 1.35)
+        T = n - 1
+        trunc = np.zeros(T, bool)
+        trunc[-1] = True
+        episodes.append(
+            data.Episode(o, a, r.astype(np.float32), np.zeros(T, bool), trunc, 0.0,
+                         float((hinge >= 1.35).any()))
+        )  # fmt: skip
+    return episodes
+
+
+def adroit_datasets(cfg: CollectConfig, wanted) -> dict[str, list[data.Episode]]:
+    """``expert``: the DAPG policy with its Gaussian noise (D4RL's recipe). ``cloned``: half
+    demonstrations, half rollouts of a behaviour-cloning policy fitted to them. ``human``
+    (door only): the human demonstrations."""
     spec = envs.get_spec(cfg.env)
-    if not spec.train_regimes or cfg.env in envs.ADROIT:
-        raise ValueError(
-            f"collect.py makes Stochastic MuJoCo data (hopper, walker2d), not {cfg.env}"
+    episodes = max(1, cfg.size // spec.max_steps)
+    expert = DapgPolicy.load(cfg.env, cfg.policy_dir)
+    parts = {}
+    if "expert" in wanted:
+        parts["expert"] = rollout(
+            cfg.env, [expert], [0.0], None, episodes, cfg.num_envs, cfg.seed, "expert"
         )
-    wanted = DATASETS if cfg.dataset == "all" else (cfg.dataset,)
+    if {"cloned", "human"} & set(wanted):
+        if cfg.env == "door":
+            demos = door_human_demos(cfg.policy_dir)
+        else:
+            if "human" in wanted:
+                raise ValueError("--dataset human: only door has human demonstrations here")
+            # NOTE(deviation): D4RL clones 25 human demonstrations per task; only door's are
+            # public here, so pen, hammer and relocate clone 25 episodes of the expert policy.
+            demos = rollout(cfg.env, [expert], [0.0], None, 25, 25, cfg.seed + 5, "demos")
+        if "human" in wanted:
+            parts["human"] = demos
+    if "cloned" in wanted:
+        clone = fit_clone(demos, cfg.clone_steps, cfg.seed)
+        half = max(1, episodes // 2)
+        n_demo = sum(len(e) for e in demos)
+        # the demonstrations are repeated until they fill half of the transitions
+        reps = max(1, round(half * spec.max_steps / n_demo))
+        parts["cloned"] = demos * reps + rollout(
+            cfg.env, [clone], [0.0], None, half, cfg.num_envs, cfg.seed + 3, "cloned"
+        )
+    return parts
+
+
+def default_size(name: str) -> int:
+    """Transitions per dataset: 1M pooled for Stochastic MuJoCo (D4RL's scale); 200k for an
+    Adroit expert / cloned dataset (D4RL: 5000 episodes, 0.5-1M; 200k roll out in about two
+    minutes per task on one core)."""
+    return 200_000 if name in envs.ADROIT else data.DEFAULT_SIZE
+
+
+def build_datasets(cfg: CollectConfig) -> dict:
+    """Roll out the committed policies and write the requested datasets."""
+    spec = envs.get_spec(cfg.env)
+    cfg = dataclasses.replace(cfg, size=cfg.size or default_size(cfg.env))
+    names = DATASETS
+    if cfg.env in envs.ADROIT:
+        names = ADROIT_DATASETS if cfg.env == "door" else ADROIT_DATASETS[:2]
+    wanted = names if cfg.dataset == "all" else (cfg.dataset,)
     for d in wanted:
-        if d not in DATASETS:
-            raise ValueError(f"unknown dataset {d!r}; choose one of {', '.join(DATASETS)} or all")
+        if d not in names:
+            raise ValueError(
+                f"unknown dataset {d!r} for {cfg.env}; choose one of {', '.join(names)} or all"
+            )
+    if cfg.env in envs.ADROIT:
+        return write_datasets(cfg, adroit_datasets(cfg, wanted), "DAPG expert / BC policies")
+    wanted = DATASETS if cfg.dataset == "all" else (cfg.dataset,)
     pdir = Path(cfg.policy_dir) / cfg.env
     if not (pdir / "snapshots.json").is_file():
         raise FileNotFoundError(
@@ -308,16 +472,20 @@ def build_datasets(cfg: CollectConfig) -> dict:
         parts["medium-replay"] = rollout(
             cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay"
         )
+    return write_datasets(cfg, parts, "SAC snapshots")
+
+
+def write_datasets(cfg: CollectConfig, parts: dict, algorithm: str) -> dict:
+    """Each dataset as a local Minari dataset plus its ``stats.json``; prints the table."""
     command = "python " + " ".join(sys.argv)
     report = {}
-    for d in wanted:
-        eps = parts[d]
+    for d, eps in parts.items():
         path = data.write_minari(
             data.local_id(cfg.env, d, cfg.size),
             eps,
             cfg.data_dir,
-            algorithm_name="SAC snapshots",
-            description=f"I-TAP pooled {cfg.env} {d}, regimes {list(regimes)}: {command}",
+            algorithm_name=algorithm,
+            description=f"I-TAP {cfg.env} {d}: {command}",
         )
         report[d] = dataset_report(cfg.env, eps, command)
         (path / "stats.json").write_text(json.dumps(report[d], indent=1))
@@ -334,26 +502,30 @@ def dataset_report(name: str, episodes: list[data.Episode], command: str) -> dic
     for r in sorted({ep.regime for ep in episodes}):
         eps = [ep for ep in episodes if ep.regime == r]
         whole = [ep for ep in eps if ep.terminations[-1] or len(ep) == T] or eps
+        if name in envs.ADROIT:  # whole episodes, of the env's horizon or a demo's own length
+            whole = eps
         score = envs.normalized_score(name, [ep.rewards.sum() for ep in whole])
         out["regimes"][str(r)] = {
             "episodes": len(eps),
             "transitions": int(sum(len(ep) for ep in eps)),
             "score_mean": float(score.mean()),
             "score_std": float(score.std()),
+            "success": float(np.mean([ep.success for ep in eps])),  # NaN: not recorded
         }
     return out
 
 
 def markdown_report(name: str, report: dict) -> str:
     lines = [
-        "| dataset | regime | episodes | transitions | normalized return |",
-        "|---|---|---|---|---|",
+        "| dataset | regime | episodes | transitions | normalized return | success |",
+        "|---|---|---|---|---|---|",
     ]
     for d, rep in report.items():
         for r, s in rep["regimes"].items():
+            success = "—" if np.isnan(s["success"]) else f"{s['success']:.2f}"
             lines.append(
                 f"| {name}-{d} | {r} | {s['episodes']} | {s['transitions']} | "
-                f"{s['score_mean']:.1f} ± {s['score_std']:.1f} |"
+                f"{s['score_mean']:.1f} ± {s['score_std']:.1f} | {success} |"
             )
     return "\n".join(lines)
 

@@ -72,10 +72,12 @@ class TrainConfig:
     env: str = "hopper"
     """hopper | walker2d | pen | door | hammer | relocate."""
     dataset: str = "medium"
-    """medium | medium-replay | medium-expert (pooled, built by collect.py if missing),
-    a Minari id under --data-dir, or a path to a D4RL .hdf5 / 1R2R .pkl file."""
+    """medium | medium-replay | medium-expert (pooled MuJoCo), expert | cloned | human (Adroit;
+    the default there is expert): built by collect.py if missing. Or a Minari id under
+    --data-dir, or a path to a D4RL .hdf5 / 1R2R .pkl file."""
     data_size: int = data.DEFAULT_SIZE
-    """Transitions of our pooled dataset (collect.py --size): 1M (D4RL's scale) or smaller."""
+    """Transitions of our dataset (collect.py --size): 1M pooled MuJoCo (D4RL's scale), 200k
+    Adroit, or smaller."""
     preset: str = "cpu"
     """paper (the App. table, for a GPU) | cpu (2 cores, under an hour) | tiny (tests)."""
     exp_name: str = "itap"
@@ -135,17 +137,24 @@ TRAIN_PRESETS = {
 }  # fmt: skip
 
 
-def preset_config(preset: str, env: str) -> TrainConfig:
-    """The defaults a preset stands for (CLI flags then override any field)."""
+ADROIT_DEPTH = {"expert": 3, "cloned": 2, "human": 2}
+"""Residual depth D per Adroit dataset (Sec. 4: D = 2 for cloned, D = 3 for expert data)."""
+
+
+def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainConfig:
+    """The defaults a preset stands for (CLI flags then override any field). ``dataset``
+    defaults to ``medium`` (MuJoCo) / ``expert`` (Adroit); on Adroit it picks the depth."""
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(TRAIN_PRESETS)}")
     envs.get_spec(env)
-    stage = preset
-    if preset == "paper" and env in envs.ADROIT:
-        stage = "paper-adroit"
+    adroit = env in envs.ADROIT
+    dataset = dataset or ("expert" if adroit else "medium")
+    stage = "paper-adroit" if preset == "paper" and adroit else preset
     p = TRAIN_PRESETS[preset]
     cfg = TrainConfig(
         env=env,
+        dataset=dataset,
+        data_size=collect.default_size(env),
         preset=preset,
         rqvae=rqvae.RQVAEConfig(**rqvae.RQVAE_PRESETS[stage]),
         prior=prior.PriorConfig(**prior.PRIOR_PRESETS[stage]),
@@ -155,8 +164,11 @@ def preset_config(preset: str, env: str) -> TrainConfig:
         eval=EvalSettings(**p.get("eval", {})),
         **{k: v for k, v in p.items() if k not in ("stage1", "stage2", "eval")},
     )
-    if env in envs.ADROIT and preset != "tiny":
+    if adroit and preset != "tiny":
+        # the paper's Adroit planner (J = 4 completions, kappa 10 %, T = 1) over a D = 2 / 3
+        # stack, so that completions differ and kappa keeps several root children
         cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
+        cfg.rqvae = dataclasses.replace(cfg.rqvae, depth=ADROIT_DEPTH.get(dataset, 3))
     return sync(cfg)
 
 
@@ -211,6 +223,11 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
         depth=cfg.rqvae.depth,
     )
     cfg.planner = dataclasses.replace(cfg.planner, macro_len=cfg.macro_len, gamma=cfg.gamma)
+    if cfg.planner.n_completions > 1 and cfg.rqvae.depth == 1:
+        raise ValueError(
+            f"--planner.n-completions {cfg.planner.n_completions} completes depth-1 stacks, "
+            "which are all the same stack: use --planner.n-completions 1 or --rqvae.depth >= 2"
+        )
     return cfg
 
 
@@ -357,7 +374,7 @@ def load_episodes(cfg: TrainConfig) -> list[data.Episode]:
     try:
         episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir, cfg.data_size)
     except FileNotFoundError:
-        if cfg.dataset not in collect.DATASETS:
+        if cfg.dataset not in collect.DATASETS + collect.ADROIT_DATASETS:
             raise
         print(f"no {cfg.dataset} dataset for {cfg.env} in {cfg.data_dir}: building it")
         collect.build_datasets(

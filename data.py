@@ -51,6 +51,8 @@ class Episode:
     truncations: np.ndarray  # (T,) bool
     regime: float = float("nan")
     """The hidden force regime the episode was collected in (NaN when unknown)."""
+    success: float = float("nan")
+    """Adroit: 1.0 if the task was solved during the episode (NaN when unknown)."""
 
     def __len__(self) -> int:
         return len(self.rewards)

@@ -208,12 +208,15 @@ class EnvBatch:
         self.envs = [make_env(name, r, pomdp) for r in self.regimes]
         self.num = len(self.envs)
         self.done = np.ones(self.num, dtype=bool)
+        self.success = np.zeros(self.num, dtype=bool)
+        """Adroit: ``info["success"]`` was True at some step of the slot's episode."""
         self.obs = None
 
     def reset(self, seeds) -> np.ndarray:
         """-> observations ``(R, obs_dim)``; ``seeds`` one int per slot."""
         self.obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
         self.done[:] = False
+        self.success[:] = False
         return self.obs.copy()
 
     def step(self, actions: np.ndarray):
@@ -222,8 +225,9 @@ class EnvBatch:
         term = np.zeros(self.num, dtype=bool)
         trunc = np.zeros(self.num, dtype=bool)
         for i in np.flatnonzero(~self.done):
-            obs, reward[i], term[i], trunc[i], _ = self.envs[i].step(actions[i])
+            obs, reward[i], term[i], trunc[i], info = self.envs[i].step(actions[i])
             self.obs[i] = obs
+            self.success[i] |= bool(info.get("success", False))
         self.done |= term | trunc
         return self.obs.copy(), reward, term, trunc
 

@@ -159,7 +159,7 @@ def run_episodes(
     desc: str = "episodes",
 ) -> dict:
     """One episode per (regime, seed) slot, all at once.
-    -> returns, lengths, falls (terminated episodes), decision times."""
+    -> returns, lengths, falls (terminated episodes), success (Adroit), decision times."""
     cfg = run.cfg
     L, name = cfg.macro_len, cfg.env
     T = max_steps or envs.get_spec(name).max_steps
@@ -191,7 +191,8 @@ def run_episodes(
     bar.close()
     batch.close()
     returns = hist.rew[:, :T].sum(1)
-    return {"returns": returns, "lengths": length, "falls": fell, "decision_seconds": times}
+    return {"returns": returns, "lengths": length, "falls": fell, "success": batch.success,
+            "decision_seconds": times}  # fmt: skip
 
 
 def summarize(name: str, regimes, returns) -> dict:
@@ -274,6 +275,7 @@ def evaluate(
             falls=ep["falls"].tolist(),
             mean_length=float(ep["lengths"].mean()),
             fall_rate=float(ep["falls"].mean()),
+            success_rate=float(ep["success"].mean()),
             seconds_per_decision_call=float(dt[:, 0].mean()) if len(dt) else 0.0,
             mean_batch=float(dt[:, 1].mean()) if len(dt) else 0.0,
         )
@@ -347,12 +349,13 @@ def markdown(results: dict) -> str:
     lines.append(
         "| mean | " + " | ".join(f"{results['settings'][k]['mean']:.1f}" for k in labels) + " |"
     )
-    if all("mean_length" in results["settings"][k] for k in labels):
-        cells = [
-            f"{results['settings'][k]['mean_length']:.0f} "
-            f"({100 * results['settings'][k]['fall_rate']:.0f} % fall)"
-            for k in labels
-        ]
+    sets = [results["settings"][k] for k in labels]
+    if results["env"] in envs.ADROIT and all("success_rate" in r for r in sets):
+        lines.append(
+            "| success rate | " + " | ".join(f"{r['success_rate']:.2f}" for r in sets) + " |"
+        )
+    elif all("mean_length" in r for r in sets):
+        cells = [f"{r['mean_length']:.0f} ({100 * r['fall_rate']:.0f} % fall)" for r in sets]
         lines.append("| steps per episode | " + " | ".join(cells) + " |")
     for k, v in results.get("paired", {}).items():
         lines.append(f"\npaired difference {k}: {v['mean']:.1f} ± {v['se']:.1f} (SE)")

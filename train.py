@@ -49,8 +49,9 @@ def parse(argv=None) -> TrainConfig:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default="cpu")
     pre.add_argument("--env", default="hopper")
+    pre.add_argument("--dataset", default=None)
     known, _ = pre.parse_known_args(argv)
-    default = config.preset_config(known.preset, known.env)
+    default = config.preset_config(known.preset, known.env, known.dataset)
     return config.sync(tyro.cli(TrainConfig, default=default, args=argv))
 
 

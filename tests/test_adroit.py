@@ -1,0 +1,101 @@
+"""Adroit from the committed DAPG policies: expert / cloned / human data, presets, one command."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import collect
+import config
+import data
+import envs
+import train
+
+
+def test_dapg_policy_is_the_documented_forward_pass():
+    """One observation through the stored pen policy, written out element by element."""
+    pi = collect.DapgPolicy.load("pen")
+    p = {
+        k: np.asarray(v, np.float64)
+        for k, v in np.load(collect.POLICY_DIR / "pen/dapg.npz").items()
+    }
+    obs = np.random.default_rng(0).normal(size=45)
+    x = [(obs[i] - p["in_shift"][i]) / (p["in_scale"][i] + 1e-8) for i in range(45)]
+    for W, b in (("W0", "b0"), ("W1", "b1")):
+        x = [math.tanh(sum(p[W][j, i] * x[i] for i in range(len(x))) + p[b][j])
+             for j in range(len(p[b]))]  # fmt: skip
+    out = [sum(p["W2"][j, i] * x[i] for i in range(len(x))) + p["b2"][j] for j in range(24)]
+    mean = np.array(out) * p["out_scale"] + p["out_shift"]
+    np.testing.assert_allclose(pi.mean(obs[None])[0], mean, rtol=1e-10, atol=1e-10)
+    g = torch.Generator().manual_seed(3)
+    eps = torch.randn((1, 24), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    noisy = np.clip(mean + np.exp(p["log_std"]) * eps.numpy()[0], -1, 1)
+    np.testing.assert_allclose(pi.act(obs[None], g)[0], noisy, rtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def door_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("door")
+    cfg = collect.CollectConfig(env="door", dataset="all", size=400, clone_steps=50,
+                                num_envs=2, data_dir=str(d))  # fmt: skip
+    return cfg, collect.build_datasets(cfg)
+
+
+def test_expert_cloned_and_human_datasets_read_back_as_their_statistics(door_data):
+    cfg, report = door_data
+    assert set(report) == {"expert", "cloned", "human"}
+    demos = collect.door_human_demos()
+    assert len(demos) == 25 and all(len(e) < 300 for e in demos)
+    for name, rep in report.items():
+        eps = data.load_dataset(name, "door", cfg.data_dir, cfg.size)
+        row = rep["regimes"]["0.0"]
+        assert row["episodes"] == len(eps) and row["transitions"] == sum(len(e) for e in eps)
+        assert 0.0 <= row["success"] <= 1.0
+        score = envs.normalized_score("door", [e.rewards.sum() for e in eps]).mean()
+        assert abs(score - row["score_mean"]) < 1e-3
+    expert = data.load_dataset("expert", "door", cfg.data_dir, cfg.size)
+    assert len(expert) == 2 and all(len(e) == 200 for e in expert)  # the v1 horizon
+    cloned = data.load_dataset("cloned", "door", cfg.data_dir, cfg.size)
+    n_demo = sum(len(e) not in (200,) for e in cloned)  # demonstrations keep their own lengths
+    assert n_demo == 25 and len(cloned) == 25 + 1  # half demonstrations, half clone rollouts
+
+
+def test_pomdp_masks_are_zero_in_the_training_data(door_data):
+    cfg, _ = door_data
+    tc = config.preset_config("tiny", "door", "expert")
+    tc.data_dir, tc.data_size, tc.pomdp = cfg.data_dir, cfg.size, True
+    eps = config.load_episodes(tc)
+    idx = list(envs.get_spec("door").pomdp_mask)
+    assert all(np.all(e.observations[:, idx] == 0) for e in eps)
+    tc.pomdp = False
+    assert any(np.any(e.observations[:, idx] != 0) for e in config.load_episodes(tc))
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+@pytest.mark.parametrize("dataset", ["expert", "cloned"])
+def test_adroit_presets_plan_over_distinct_completions(preset, dataset):
+    cfg = config.preset_config(preset, "door", dataset)
+    assert cfg.rqvae.depth == config.ADROIT_DEPTH[dataset] == cfg.prior.depth
+    assert cfg.planner.n_completions == 4 and cfg.planner.keep_frac == 0.1
+    # J = 4 completions of distinct depth-1 codes: 64 root candidates, kappa keeps 7 of them
+    assert collect_keep(cfg) == 7
+    with pytest.raises(ValueError, match="all the same stack"):
+        train.parse(["--env", "door", "--dataset", dataset, "--preset", preset,
+                     "--rqvae.depth", "1"])  # fmt: skip
+
+
+def collect_keep(cfg):
+    import mcts
+
+    return mcts.keep_count(cfg.planner.n_coarse * cfg.planner.n_completions, cfg.planner.keep_frac)
+
+
+def test_one_command_builds_pen_expert_trains_and_scores(tmp_path):
+    args = ["--env", "pen", "--preset", "tiny", "--dataset", "expert", "--data-size", "300",
+            "--data-dir", str(tmp_path / "data"), "--run-dir", str(tmp_path / "runs")]  # fmt: skip
+    run = train.main(train.parse(args))[0]
+    res = json.loads((run / "eval/results.json").read_text())
+    assert 0.0 <= res["settings"]["default"]["success_rate"] <= 1.0
+    assert (tmp_path / "data" / data.local_id("pen", "expert", 300) / "stats.json").is_file()
