@@ -169,7 +169,7 @@ def train_stage(
             config.save_stage(path, model, opt, step, done, cfg, states, **extra, **more)
 
     bar = tqdm(total=s.steps, initial=step, desc=name, unit="step", disable=not ranks.main)
-    t0 = time.time()
+    t0, step0 = time.time(), step
     while step < s.steps:
         model.train()
         for g in opt.param_groups:
@@ -208,6 +208,12 @@ def train_stage(
                 f"`python train.py --resume {run}`"
             )
     bar.close()
+    dt = max(time.time() - t0, 1e-9)
+    say(
+        f"{name}: {step - step0} steps in {dt / 60:.1f} min, "
+        f"{(step - step0) * s.batch_size * ranks.world / dt:.0f} chunks/s "
+        f"({ranks.world} process{'es' if ranks.world > 1 else ''})"
+    )
     prints = ranks.gather(fingerprint(model))
     if len(set(prints)) > 1:
         raise RuntimeError(f"{name}: the ranks' parameters or codebooks diverged: {prints}")
