@@ -178,6 +178,24 @@ def load_hdf5(path: str | Path) -> list[Episode]:
     return split_flat(flat, str(path), dones)
 
 
+def write_hdf5(episodes: list[Episode], path: str | Path) -> Path:
+    """Episodes as one D4RL-layout HDF5 file (``observations``, ``next_observations``,
+    ``actions``, ``rewards``, ``terminals``, ``timeouts``), written atomically."""
+    import h5py
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        f["observations"] = np.concatenate([e.observations[:-1] for e in episodes])
+        f["next_observations"] = np.concatenate([e.observations[1:] for e in episodes])
+        f["actions"] = np.concatenate([e.actions for e in episodes])
+        f["rewards"] = np.concatenate([e.rewards for e in episodes])
+        f["terminals"] = np.concatenate([e.terminations for e in episodes])
+        f["timeouts"] = np.concatenate([e.truncations for e in episodes])
+    os.replace(tmp, path)
+    return path
+
+
 def load_pickle(path: str | Path) -> list[Episode]:
     """A 1R2R pickle: a dict of observations, actions, next_observations, rewards, terminals.
 

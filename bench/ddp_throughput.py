@@ -19,14 +19,13 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
-import numpy as np
 import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import collect  # noqa: E402
+import data  # noqa: E402
 
 
 @dataclass
@@ -41,13 +40,7 @@ class DDPThroughputConfig:
 def write_dataset(path: Path) -> None:
     torch.manual_seed(0)
     eps = collect.rollout("hopper", [collect.Actor(11, 3, hidden=16)], [0.0], None, 64, 32, 0)
-    with h5py.File(path, "w") as f:
-        f["observations"] = np.concatenate([e.observations[:-1] for e in eps])
-        f["next_observations"] = np.concatenate([e.observations[1:] for e in eps])
-        f["actions"] = np.concatenate([e.actions for e in eps])
-        f["rewards"] = np.concatenate([e.rewards for e in eps])
-        f["terminals"] = np.concatenate([e.terminations for e in eps])
-        f["timeouts"] = np.concatenate([e.truncations for e in eps])
+    data.write_hdf5(eps, path)
 
 
 def main(args: DDPThroughputConfig) -> dict:

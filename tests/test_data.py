@@ -69,6 +69,7 @@ def test_hdf5_round_trip_and_errors(tmp_path):
     eps = make_episodes()
     write_hdf5(tmp_path / "d.hdf5", flat_of(eps))
     assert_same(eps, data.load_dataset(str(tmp_path / "d.hdf5"), "toy"))
+    assert_same(eps, data.load_hdf5(data.write_hdf5(eps, tmp_path / "ours.hdf5")))
 
     flat = flat_of(eps)
     del flat["timeouts"]

@@ -5,13 +5,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-import h5py
-import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
 
 import collect
+import data
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,13 +21,7 @@ def d4rl_file(tmp_path_factory):
     torch.manual_seed(0)
     eps = collect.rollout("hopper", [collect.Actor(11, 3, hidden=16)], [0.0, 5.0], None, 4, 4, 0)
     path = tmp_path_factory.mktemp("ddp") / "hopper.hdf5"
-    with h5py.File(path, "w") as f:
-        f["observations"] = np.concatenate([e.observations[:-1] for e in eps])
-        f["next_observations"] = np.concatenate([e.observations[1:] for e in eps])
-        f["actions"] = np.concatenate([e.actions for e in eps])
-        f["rewards"] = np.concatenate([e.rewards for e in eps])
-        f["terminals"] = np.concatenate([e.terminations for e in eps])
-        f["timeouts"] = np.concatenate([e.truncations for e in eps])
+    data.write_hdf5(eps, path)
     return path
 
 

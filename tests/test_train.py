@@ -140,18 +140,9 @@ def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
 
 def test_adroit_pomdp_from_a_d4rl_file(tmp_path):
     """Adroit: a user-supplied D4RL-layout file (here a small synthetic one), --pomdp."""
-    import h5py
-
     torch.manual_seed(0)
     eps = collect.rollout("pen", [collect.Actor(45, 24, hidden=8)], [0.0], None, 2, 2, seed=0)
-    path = tmp_path / "pen-expert.hdf5"
-    with h5py.File(path, "w") as f:
-        f["observations"] = np.concatenate([e.observations[:-1] for e in eps])
-        f["next_observations"] = np.concatenate([e.observations[1:] for e in eps])
-        f["actions"] = np.concatenate([e.actions for e in eps])
-        f["rewards"] = np.concatenate([e.rewards for e in eps])
-        f["terminals"] = np.concatenate([e.terminations for e in eps])
-        f["timeouts"] = np.concatenate([e.truncations for e in eps])
+    path = data.write_hdf5(eps, tmp_path / "pen-expert.hdf5")
     cfg = train.parse(["--env", "pen", "--preset", "tiny", "--pomdp", "--dataset", str(path),
                        "--run-dir", str(tmp_path / "runs"), "--eval.max-steps", "9"])  # fmt: skip
     run = train.main(cfg)[0]
