@@ -105,6 +105,22 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path):
     assert r.returncode != 0 and "missing" in r.stderr
     r = cli("train.py", "--preset", "huge")
     assert r.returncode != 0 and "unknown preset 'huge'" in r.stderr
+    # sizes with one source are not flags of their own
+    r = cli("train.py", "--rqvae.context-len", "3")
+    assert r.returncode != 0 and "comes from --context-len" in r.stderr
+    r = cli("train.py", "--prior.depth=2")
+    assert r.returncode != 0 and "comes from --rqvae.depth" in r.stderr
+
+
+def test_a_run_folder_with_a_broken_config_is_one_clear_error(tiny_data, tmp_path):
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
+    r = cli("evaluate.py", "--checkpoint", str(run), "--planner.macro-len", "2")
+    assert r.returncode != 0 and "comes from the checkpoint" in r.stderr
+    saved = json.loads((run / "config.json").read_text())
+    del saved["planner"]
+    (run / "config.json").write_text(json.dumps(saved))
+    r = cli("evaluate.py", "--checkpoint", str(run))
+    assert r.returncode != 0 and "no 'planner'" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
