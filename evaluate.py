@@ -46,8 +46,8 @@ class EvalConfig:
     compare: tuple[str, ...] = ()
     """Planner settings to run side by side on the same episodes, e.g. tree_depth=0."""
     against: str = ""
-    """Another run (e.g. a --context-len 1 model): evaluated on the same episodes, with the
-    paired difference to this one."""
+    """Another run (e.g. a --context-len 1 model): evaluated on the same episodes with its own
+    planner and the same --compare settings, with the paired difference per setting."""
     out: str = ""
     """Where to write results (default: <checkpoint>/eval)."""
     threads: int = 0
@@ -426,13 +426,19 @@ def main(cfg: EvalConfig) -> dict:
         torch.set_num_threads(cfg.threads)
     dev = config.device_of(cfg.device)
     res = evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None, dev)
-    if cfg.against:
-        other = evaluate(cfg.against, cfg.eval, device=dev)  # its own planner, same episodes
+    if cfg.against:  # the other run with its own planner, the same --compare settings
+        other = evaluate(cfg.against, cfg.eval, None, cfg.compare, device=dev)
         a, b = Path(cfg.checkpoint).name, Path(cfg.against).name
-        both = {**res, "settings": {a: res["settings"][next(iter(res["settings"]))],
-                                    b: other["settings"]["default"]}}  # fmt: skip
-        both["paired"] = paired_differences(res["env"], res["slots"], both, [a, b])
-        write_results(both, results_dir(cfg.checkpoint, cfg.eval, f"against__{b}"))
+        both = {**res, "settings": {}, "paired": {}}
+        for label in res["settings"]:
+            x, y = f"{a}: {label}", f"{b}: {label}"
+            pair = {x: res["settings"][label], y: other["settings"][label]}
+            both["settings"].update(pair)
+            both["paired"].update(
+                paired_differences(res["env"], res["slots"], {"settings": pair}, [x, y])
+            )
+        sub = "__".join([f"against__{b}", *cfg.compare]).replace("=", "-")
+        write_results(both, results_dir(cfg.checkpoint, cfg.eval, sub))
         res = both
     return res
 

@@ -150,8 +150,9 @@ def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
     res = evaluate.main(cfg)
     assert "reusing the identical evaluation" in capsys.readouterr().out  # tree_depth=2
     assert (a / "eval/compare__tree_depth-2__tree_depth-0/results.json").is_file()
-    assert f"{b.name} - {a.name}" in res["paired"]
-    assert (a / f"eval/against__{b.name}/results.md").is_file()
+    for label in ("tree_depth=2", "tree_depth=0"):  # each setting paired across the runs
+        assert f"{b.name}: {label} - {a.name}: {label}" in res["paired"]
+    assert (a / f"eval/against__{b.name}__tree_depth-2__tree_depth-0/results.md").is_file()
 
 
 def test_adroit_pomdp_from_a_d4rl_file(tmp_path):
