@@ -235,23 +235,29 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
 
 
 def from_dict(cls, d, where: str):
-    """A dataclass from its ``asdict`` (JSON lists back to tuples, sections recursively);
-    a missing or unknown field is one clear error naming ``where``."""
+    """A dataclass from its ``asdict`` (JSON lists back to tuples, sections recursively).
+    A missing section or an unknown field is one clear error naming ``where``; a missing
+    plain setting (one added to the code since the file was written) takes its default,
+    with a warning."""
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected a section of settings, found {type(d).__name__}")
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     missing, unknown = [n for n in names if n not in d], [k for k in d if k not in names]
-    if missing or unknown:
+    sections = [n for n in missing if dataclasses.is_dataclass(hints[n])]
+    if sections or unknown:
         what = "; ".join(
             f"{label} {', '.join(repr(k) for k in keys)}"
-            for label, keys in (("no", missing), ("unknown", unknown))
+            for label, keys in (("no", sections), ("unknown", unknown))
             if keys
         )
         raise ValueError(
             f"{where}: {what}. It was written by another version of train.py; "
             "retrain with this one (or add the settings by hand)"
         )
+    if missing:
+        defaults = {f.name: f.default for f in dataclasses.fields(cls) if f.name in missing}
+        print(f"warning: {where} has no {', '.join(missing)}; using the defaults {defaults}")
     kw = {}
     for k, v in d.items():
         t = hints[k]
