@@ -92,9 +92,10 @@ class TrainConfig:
     """c (paper: 6), for the RQ-VAE and the prior; changing it trains a new model."""
     gamma: float = 0.99
     """Discount of the returns in the tokens and of the planner's backup."""
-    absorbing: bool = True
+    absorbing: bool = False
     """Terminations are absorbing: the token after a fall is a training target with zero
-    return (DESIGN.md); --no-absorbing leaves it unsupervised padding, like a truncation."""
+    return (DESIGN.md "Terminations are absorbing"). Off by default: on Hopper medium it
+    scored lower than leaving that token unsupervised padding, like a truncation (README)."""
     val_frac: float = 0.05
     """Episodes held out for validation losses."""
     data_dir: str = "data"

@@ -11,10 +11,10 @@ Sec. 3.1 "Tokens and masking".
   ``m_t = (a_t, ..., a_{t+L-1})``, feature size ``F = 2 + obs_dim + L * act_dim``. Tokens may
   start at any primitive offset. Past the episode end a token is ``[0, 0, o_T, 0]`` (final
   observation, zero actions, zero returns); before the episode start it is a left pad.
-* Terminations are absorbing (DESIGN.md "Terminations are absorbing"): after a termination
-  (a fall) the token past the end is a real training target, the absorbing token with
-  ``G = G^(L) = 0``; after a truncation (a time limit) it is padding, excluded from the losses,
-  since the future there is unknown, not zero.
+* With ``absorbing`` (DESIGN.md "Terminations are absorbing"; ``train.py --absorbing``), after
+  a termination (a fall) the token past the end is a real training target, the absorbing
+  token with ``G = G^(L) = 0``; otherwise, and always after a truncation (a time limit), it is
+  padding, excluded from the losses.
 * ``ChunkSampler``: chunks of ``T = c + 2`` tokens (c context, current, next) at times
   ``t + (j - c) L``, normalized, with the pad and loss masks.
 
