@@ -7,8 +7,12 @@ Sec. 3.2 (stage 2, on the frozen RQ-VAE's codes), Sec. 4 (evaluation).
     python train.py --env hopper --preset paper       # the paper's sizes (GPU)
     python train.py --env hopper --rqvae.depth 2 --planner.tree-depth 2 --seeds 3
     python train.py --resume runs/<run>               # continue a killed run
+    python train.py --env door --dataset expert --pomdp
+    torchrun --standalone --nproc_per_node 4 train.py --preset paper   # DDP (README)
 
-Runs go to ``runs/{env}__{exp_name}__{seed}__{time}``: TensorBoard logs, ``config.json``,
+Under torchrun both stages run in DistributedDataParallel (NCCL on CUDA, gloo on CPU), each
+rank draws its own batches, rank 0 alone writes; a plain ``python train.py`` initializes
+nothing. Runs go to ``runs/{env}__{exp_name}__{seed}__{time}``: TensorBoard logs, ``config.json``,
 ``rqvae.pt`` and ``prior.pt`` (atomic, self-describing checkpoints), ``eval/`` results.
 Shapes: ``B`` batch, ``T = c + 2`` tokens, ``D`` depth.
 """
