@@ -431,7 +431,6 @@ def build_datasets(cfg: CollectConfig) -> dict:
             )
     if cfg.env in envs.ADROIT:
         return write_datasets(cfg, adroit_datasets(cfg, wanted), "DAPG expert / BC policies")
-    wanted = DATASETS if cfg.dataset == "all" else (cfg.dataset,)
     pdir = Path(cfg.policy_dir) / cfg.env
     if not (pdir / "snapshots.json").is_file():
         raise FileNotFoundError(
@@ -445,7 +444,10 @@ def build_datasets(cfg: CollectConfig) -> dict:
         f"expert = {expert} ({scores[expert]['mean']:.1f})"
     )
     if cfg.size < 2 * len(spec.train_regimes):
-        raise ValueError(f"--size {cfg.size} is too small: give at least 1000 transitions")
+        raise ValueError(
+            f"--size {cfg.size} is too small: give at least {2 * len(spec.train_regimes)} "
+            "transitions (two per regime)"
+        )
     regimes, n = spec.train_regimes, cfg.num_envs
     per_regime = cfg.size // len(regimes)
 

@@ -292,7 +292,9 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
     ok = torch.ones(R, 1, dtype=torch.bool)
     # value=blind draws its permutations from streams of their own, so the candidates it
     # proposes are those of the full planner wherever the kept sets agree
-    shuffle = [torch.Generator().manual_seed(g.initial_seed() + 1) for g in generators]
+    shuffle = None
+    if cfg.value == "blind":  # only this ablation pays for the extra generators
+        shuffle = [torch.Generator().manual_seed(g.initial_seed() + 1) for g in generators]
     for h in range(1, cfg.tree_depth + 1):
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
         lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle)

@@ -269,3 +269,22 @@ def test_minmax_span_floor_keeps_small_differences_small():
     ok = np.ones((1, 3), bool)
     np.testing.assert_allclose(mcts.minmax(q, ok), [[0.0, 0.5, 1.0]])
     np.testing.assert_allclose(mcts.minmax(q, ok, floor=10.0), [[0.0, 0.05, 0.1]])
+
+
+def test_value_blind_shuffles_scores_among_a_nodes_own_candidates():
+    x = torch.arange(12.0).reshape(2, 6)
+    ok = torch.tensor([[True, True, False, True, False, True], [True] * 6])
+    keys = torch.rand(2, 6, generator=torch.Generator().manual_seed(0))
+    y = mcts.shuffle_within(x, ok, keys)
+    assert torch.equal(y[~ok], x[~ok])  # not-kept slots keep their values
+    for r in range(2):  # a permutation of the row's own ok values
+        assert sorted(y[r][ok[r]].tolist()) == sorted(x[r][ok[r]].tolist())
+    assert not torch.equal(y, x)
+    model = Fake(np.random.default_rng(0).normal(size=997))
+    obs, ctx, pad = roots(2)
+    full = mcts.build_tree(model, obs, ctx, pad, cfg(tree_depth=1), gens([0, 1]))
+    blind = mcts.build_tree(model, obs, ctx, pad, cfg(tree_depth=1, value="blind"), gens([0, 1]))
+    # the same level-1 candidates are drawn; blind keeps a value-blind subset of them
+    assert np.array_equal(model.calls[0], model.calls[1])
+    kept = lambda t: sorted(t.stack[0, t.valid[0], 0].tolist())
+    assert kept(full) != kept(blind)  # full keeps the top scores; blind keeps others too
