@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -151,15 +152,26 @@ def mask_observations(name: str, obs: np.ndarray) -> np.ndarray:
     return obs
 
 
-def make_env(name: str, regime: float | str = 0.0, pomdp: bool = False, seed: int | None = None):
-    """One env: ``name`` in ENVS, ``regime`` a force name or value, ``pomdp`` for Adroit masks."""
+def make_env(
+    name: str,
+    regime: float | str = 0.0,
+    pomdp: bool = False,
+    seed: int | None = None,
+    render_size: int = 0,
+):
+    """One env: ``name`` in ENVS, ``regime`` a force name or value, ``pomdp`` for Adroit masks;
+    ``render_size`` > 0 makes ``env.render()`` return ``(size, size, 3)`` uint8 frames (with
+    ``MUJOCO_GL=egl`` when there is no display and MUJOCO_GL is unset)."""
     spec = get_spec(name)
     fmax = parse_regime(name, regime)
     if name in ADROIT:
         import gymnasium_robotics  # registers the Adroit envs
 
         gym.register_envs(gymnasium_robotics)
-    env = gym.make(spec.gym_id, max_episode_steps=spec.max_steps)
+    if render_size and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless; gymnasium reads it at the first render
+    view = dict(render_mode="rgb_array", width=render_size, height=render_size)
+    env = gym.make(spec.gym_id, max_episode_steps=spec.max_steps, **(view if render_size else {}))
     if pomdp:
         if not spec.pomdp_mask:
             raise ValueError(f"--pomdp is defined for {', '.join(ADROIT)} only, not {name}")
@@ -193,6 +205,10 @@ def clone_env(name: str, env: gym.Env) -> gym.Env:
     return new
 
 
+class RenderError(RuntimeError):
+    """MuJoCo has no OpenGL backend to render with."""
+
+
 class EnvBatch:
     """R independent envs stepped together, without autoreset (one episode per slot).
 
@@ -202,10 +218,10 @@ class EnvBatch:
     ``collect.py`` and ``evaluate.py``.
     """
 
-    def __init__(self, name: str, regimes, pomdp: bool = False):
+    def __init__(self, name: str, regimes, pomdp: bool = False, render_size: int = 0):
         self.name = name
         self.regimes = [parse_regime(name, r) for r in regimes]
-        self.envs = [make_env(name, r, pomdp) for r in self.regimes]
+        self.envs = [make_env(name, r, pomdp, render_size=render_size) for r in self.regimes]
         self.num = len(self.envs)
         self.done = np.ones(self.num, dtype=bool)
         self.success = np.zeros(self.num, dtype=bool)
@@ -230,6 +246,16 @@ class EnvBatch:
             self.success[i] |= bool(info.get("success", False))
         self.done |= term | trunc
         return self.obs.copy(), reward, term, trunc
+
+    def render(self, slots) -> list[np.ndarray]:
+        """-> one ``(size, size, 3)`` uint8 frame per slot in ``slots`` (needs ``render_size``)."""
+        try:
+            return [self.envs[i].render() for i in slots]
+        except Exception as e:  # the GL backend is chosen when mujoco is imported
+            raise RenderError(
+                f"MuJoCo could not render ({type(e).__name__}: {e}); on a machine without a "
+                "display run with MUJOCO_GL=egl (or MUJOCO_GL=osmesa)"
+            ) from e
 
     def close(self):
         for env in self.envs:

@@ -11,6 +11,7 @@ then replans. Episodes of every regime run at once in one ``envs.EnvBatch``.
 
     python evaluate.py --checkpoint runs/<run>
     python evaluate.py --checkpoint runs/<run> --compare tree_depth=3 tree_depth=0
+    python evaluate.py --checkpoint runs/<run> --compare tree_depth=3 tree_depth=0 --video
 
 Shapes: ``R`` parallel episodes, ``c`` context, ``D`` depth, ``L`` macro length.
 """
@@ -54,6 +55,14 @@ class EvalConfig:
     """torch CPU threads (0 = torch's default; 1 when another job shares the cores)."""
     device: str = "auto"
     """auto (cuda if available, else cpu) | cpu | cuda: where the models plan."""
+    video: bool = False
+    """Also render the first episode of every regime for each setting (GIFs and a strip of
+    frames per regime in <checkpoint>/eval/video; MuJoCo renders with EGL when there is no
+    display)."""
+    video_every: int = 4
+    """Keep a frame every this many env steps."""
+    video_size: int = 256
+    """Frame width and height in pixels."""
 
 
 def default_regimes(name: str, settings: EvalSettings) -> list[float]:
@@ -157,9 +166,13 @@ def run_episodes(
     max_steps: int = 0,
     replan_every: int = 0,
     desc: str = "episodes",
+    render_every: int = 0,
+    render_size: int = 256,
 ) -> dict:
     """One episode per (regime, seed) slot, all at once.
-    -> returns, lengths, falls (terminated episodes), success (Adroit), decision times."""
+    -> returns, lengths, falls (terminated episodes), success (Adroit), decision times; with
+    ``render_every`` > 0 also ``frames``: per slot a list of ``(t, (size, size, 3) uint8)``,
+    the state after step t, every ``render_every`` steps and at the episode's last step."""
     cfg = run.cfg
     L, name = cfg.macro_len, cfg.env
     T = max_steps or envs.get_spec(name).max_steps
@@ -167,8 +180,12 @@ def run_episodes(
     if not 1 <= every <= L:
         raise ValueError(f"--replan-every must be in 1..{L} (the macro length), got {every}")
     envs.check_obs_dim(name, cfg.rqvae.obs_dim, "the checkpoint")
-    batch = envs.EnvBatch(name, regimes, cfg.pomdp)
+    batch = envs.EnvBatch(name, regimes, cfg.pomdp, render_size if render_every else 0)
     hist = History.start(batch, seeds, T, L)
+    frames = [[] for _ in range(batch.num)]
+    if render_every:
+        for i, f in enumerate(batch.render(range(batch.num))):
+            frames[i].append((0, f))
     gens = [torch.Generator().manual_seed(int(s) * 7919 + 17) for s in seeds]
     length = np.zeros(batch.num, dtype=int)
     fell = np.zeros(batch.num, dtype=bool)
@@ -185,6 +202,10 @@ def run_episodes(
             length[running] += 1
             fell |= term
             t += 1
+            if render_every:
+                show = np.flatnonzero(running & ((t % render_every == 0) | batch.done | (t == T)))
+                for i, f in zip(show, batch.render(show)):
+                    frames[i].append((t, f))
             if batch.done.all():
                 break
         bar.update(min(every, T - bar.n))
@@ -192,7 +213,7 @@ def run_episodes(
     batch.close()
     returns = hist.rew[:, :T].sum(1)
     return {"returns": returns, "lengths": length, "falls": fell, "success": batch.success,
-            "decision_seconds": times}  # fmt: skip
+            "decision_seconds": times, "frames": frames}  # fmt: skip
 
 
 def summarize(name: str, regimes, returns) -> dict:
@@ -246,9 +267,7 @@ def evaluate(
             f"planner macro_len={base.macro_len}, gamma={base.gamma} contradict the checkpoint "
             f"(L={run.cfg.macro_len}, gamma={run.cfg.gamma}); they come from the run"
         )
-    regimes = default_regimes(name, settings)
-    slots = [r for r in regimes for _ in range(settings.episodes)]
-    seeds = [settings.seed * 100_003 + i for i in range(len(slots))]
+    regimes, slots, seeds = episode_slots(name, settings)
     labels = list(compare) or ["default"]
     key = {"slots": slots, "seeds": seeds, "max_steps": settings.max_steps,
            "replan_every": settings.replan_every}  # fmt: skip
@@ -291,6 +310,90 @@ def evaluate(
     sub = "compare__" + "__".join(labels).replace("=", "-") if compare else ""
     write_results(results, Path(out_dir or results_dir(run_dir, settings, sub)))
     return results
+
+
+def episode_slots(name: str, settings: EvalSettings):
+    """-> regimes, the regime of every episode slot, its seed (env reset and planner)."""
+    regimes = default_regimes(name, settings)
+    slots = [r for r in regimes for _ in range(settings.episodes)]
+    seeds = [settings.seed * 100_003 + i for i in range(len(slots))]
+    return regimes, slots, seeds
+
+
+def record_videos(
+    run_dir, settings: EvalSettings, planner=None, compare=(), every=4, size=256, device="cpu",
+    out_dir=None,
+) -> Path:  # fmt: skip
+    """Render the first episode slot of every regime under each planner setting.
+
+    The slots keep the evaluation's env and planner seeds, so the settings' episodes are twins
+    (same start, same force noise). Writes ``{label}__force{r}.gif`` and one
+    ``strip__force{r}.png`` per regime (a row of frames per setting) into ``out_dir``
+    (default ``<run>/eval/video``) -> that folder.
+    """
+    run = config.load_run(run_dir, device)
+    name = run.cfg.env
+    base = planner or run.cfg.planner
+    _, slots, seeds = episode_slots(name, settings)
+    first = sorted({r: i for i, r in reversed(list(enumerate(slots)))}.values())
+    out = Path(out_dir or results_dir(run_dir, settings, "video"))
+    out.mkdir(parents=True, exist_ok=True)
+    dt = envs.make_env(name).unwrapped.dt
+    rows = {}
+    for label in list(compare) or ["default"]:
+        pcfg = base if label == "default" else apply_overrides(base, label)
+        ep = run_episodes(
+            run, [slots[i] for i in first], [seeds[i] for i in first], pcfg,
+            settings.max_steps, settings.replan_every, f"video {label}", every, size,
+        )  # fmt: skip
+        score = envs.normalized_score(name, ep["returns"])
+        for k, i in enumerate(first):
+            frames = ep["frames"][k]
+            write_gif(out / f"{label}__force{slots[i]}.gif", [f for _, f in frames], dt * every)
+            fell = f", fell at step {ep['lengths'][k]}" if ep["falls"][k] else ""
+            rows.setdefault((slots[i], seeds[i]), []).append(
+                (f"{label}: {score[k]:.1f}{fell}", frames)
+            )
+    for (r, seed), row in rows.items():
+        frame_strip(row, out / f"strip__force{r}.png", f"{name}, force {r}, episode seed {seed}")
+    print(f"wrote {len(rows)} strips and {sum(map(len, rows.values()))} GIFs to {out}")
+    return out
+
+
+def write_gif(path: Path, frames, seconds_per_frame: float) -> None:
+    from PIL import Image
+
+    images = [Image.fromarray(f) for f in frames]
+    ms = max(20, round(1000 * seconds_per_frame))  # browsers play faster GIFs at 10 fps
+    tmp = path.with_suffix(".tmp.gif")
+    images[0].save(tmp, save_all=True, append_images=images[1:], duration=ms, loop=0)
+    tmp.replace(path)
+
+
+def frame_strip(rows, path: Path, title: str, columns: int = 8) -> None:
+    """One row of ``columns`` frames per ``(label, [(t, frame), ...])``, at the same times in
+    every row (a row whose episode ended shows its last frame)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t_max = max(fr[-1][0] for _, fr in rows)
+    times = np.linspace(0, t_max, columns).round().astype(int)
+    fig, axes = plt.subplots(len(rows), columns, figsize=(1.6 * columns, 1.8 * len(rows)),
+                             squeeze=False)  # fmt: skip
+    for ax_row, (label, frames) in zip(axes, rows):
+        ts = np.array([t for t, _ in frames])
+        for ax, want in zip(ax_row, times):
+            k = min(np.searchsorted(ts, want), len(ts) - 1)
+            ax.imshow(frames[k][1])
+            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_xlabel(f"t = {ts[k]}", fontsize=7)
+        ax_row[0].set_ylabel(label, fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def results_dir(run_dir, settings: EvalSettings, sub: str = "") -> Path:
@@ -440,11 +543,15 @@ def main(cfg: EvalConfig) -> dict:
         sub = "__".join([f"against__{b}", *cfg.compare]).replace("=", "-")
         write_results(both, results_dir(cfg.checkpoint, cfg.eval, sub))
         res = both
+    if cfg.video:
+        out = Path(cfg.out) / "video" if cfg.out else None
+        record_videos(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.video_every,
+                      cfg.video_size, dev, out)  # fmt: skip
     return res
 
 
 if __name__ == "__main__":
     try:
         main(cli())
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, envs.RenderError) as e:
         sys.exit(f"error: {e}")

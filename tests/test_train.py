@@ -200,3 +200,42 @@ def test_the_agent_builds_its_context_as_training_chunks_do():
             rtol=1e-5,
         )
         assert pad.sum() == c - min(c, t // L)  # a context token needs a whole macro step
+
+
+def renders() -> bool:
+    """Whether MuJoCo can render offscreen here (EGL without a display), probed in a fresh
+    process: a failed GL backend cannot be swapped for another inside one process."""
+    probe = ("import envs; b = envs.EnvBatch('hopper', [0.0], render_size=16); b.reset([0]); "
+             "b.render([0])")  # fmt: skip
+    return (
+        subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True).returncode == 0
+    )
+
+
+@pytest.mark.skipif(not renders(), reason="MuJoCo has no offscreen OpenGL backend here")
+def test_video_renders_twin_episodes(tiny_data, tmp_path):
+    from PIL import Image
+
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
+    rcfg = config.load_run(run, "cpu")
+    slots, seeds = [0.0, 5.0], [3, 4]
+    plain = evaluate.run_episodes(rcfg, slots, seeds, rcfg.cfg.planner, max_steps=7)
+    shown = evaluate.run_episodes(rcfg, slots, seeds, rcfg.cfg.planner, max_steps=7,
+                                  render_every=3, render_size=32)  # fmt: skip
+    np.testing.assert_array_equal(plain["returns"], shown["returns"])  # rendering changes nothing
+    for frames, n in zip(shown["frames"], shown["lengths"]):
+        assert [t for t, _ in frames] == sorted({0, *range(3, n + 1, 3), n})
+        assert all(f.shape == (32, 32, 3) and f.dtype == np.uint8 for _, f in frames)
+        assert frames[0][1].std() > 0 and not np.array_equal(frames[0][1], frames[-1][1])
+    settings = config.EvalSettings(episodes=2, max_steps=7, regimes=("0", "5"))
+    out = evaluate.record_videos(run, settings, None, ("tree_depth=2", "tree_depth=0"), every=3,
+                                 size=32)  # fmt: skip
+    assert out == run / "eval/video"
+    for label in ("tree_depth=2", "tree_depth=0"):
+        for r in (0.0, 5.0):
+            gif = Image.open(out / f"{label}__force{r}.gif")
+            assert gif.size == (32, 32) and gif.n_frames >= 3
+    assert sorted(p.name for p in out.glob("strip__*.png")) == [
+        "strip__force0.0.png",
+        "strip__force5.0.png",
+    ]
