@@ -466,11 +466,8 @@ def markdown(results: dict) -> str:
 
 
 def write_results(results: dict, out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=1))
-    tmp.replace(out / "results.json")
-    (out / "results.md").write_text(markdown(results) + "\n")
+    data.atomic_write_text(out / "results.json", json.dumps(results, indent=1))
+    data.atomic_write_text(out / "results.md", markdown(results) + "\n")
     plot(results, out / "results.png")
     print(markdown(results))
     print(f"wrote {out}/results.json, results.md, results.png")

@@ -1,14 +1,18 @@
 """The diagnostics in bench/ run on a tiny run through public APIs (tyro configs)."""
 
 import importlib.util
+import json
 import math
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 import collect
 import data
+import envs
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def bench(name):
     spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up while it runs
     spec.loader.exec_module(mod)
     return mod
 
@@ -46,3 +51,30 @@ def test_value_check_runs(tiny_run, capsys):
     v = bench("value_check")
     v.main(v.ValueCheckConfig(str(tiny_run), chunks=64, candidates=4))
     assert "corr(predicted score of the real stack" in capsys.readouterr().out
+
+
+def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
+    t = bench("tables")
+    runs, data_dir = tiny_run.parent, tiny_run.parent.parent / "data"
+    cfg = dict(env="hopper", datasets=("medium",), preset="tiny", episodes=2, max_steps=6,
+               run_dir=str(runs), data_dir=str(data_dir))  # fmt: skip
+    with pytest.raises(ValueError, match="python train.py --env hopper --dataset medium-replay"):
+        t.main(t.TablesConfig("noise", **{**cfg, "datasets": ("medium-replay",)}, train=False))
+    noise = t.main(t.TablesConfig("noise", **cfg))
+    assert f"reusing {tiny_run}" in capsys.readouterr().out  # same model config, other exp name
+    assert sorted(runs.glob("*/prior.pt")) == [tiny_run / "prior.pt"]  # nothing retrained
+    assert [r["regime"] for r in noise["rows"]] == [0.0, 2.5, 5.0]
+    extra = t.main(t.TablesConfig("extrapolation", **cfg))
+    assert "reusing the identical evaluation" in capsys.readouterr().out  # shared evaluation
+    assert [r["regime"] for r in extra["rows"]] == [1.25, 3.75, 7.5]
+    res = json.loads((tiny_run / "eval/tables/results.json").read_text())
+    a, b = (np.array(res["settings"][k]["returns"]) for k in ("tree_depth=2", "tree_depth=0"))
+    slots = np.array(res["slots"])
+    for row in noise["rows"] + extra["rows"]:
+        m = slots == row["regime"]
+        d = envs.normalized_score("hopper", a[m]) - envs.normalized_score("hopper", b[m])
+        assert row["I-TAP - H = 0"][0] == pytest.approx(d.mean())
+        assert row["paper"] == t.PAPER[("hopper", "medium")][row["regime"]]
+    md = (runs / "tables/noise-hopper.md").read_text()
+    assert md.count("\n| medium |") == 3 and "81.94 ± 2.14" in md
+    assert (runs / "tables/noise-hopper.png").is_file()

@@ -1,0 +1,335 @@
+"""The paper's result tables, one command each (Sec. 4: Tables 1, 2 and 3).
+
+    python bench/tables.py noise --env hopper           # Table 1: training regimes x datasets
+    python bench/tables.py extrapolation --env hopper   # Table 2: held-out regimes x datasets
+    python bench/tables.py adroit --tasks pen door      # Table 3: expert, expert POMDP, cloned
+    python bench/tables.py noise --env hopper --datasets medium --seeds 3
+
+A cell is one ``train.py`` run per training seed (``--preset``, cpu by default) and one
+paired evaluation of it (``evaluate.evaluate`` with ``compare``): I-TAP with the run's own
+planner, its H = 0 ablation and, on Adroit, one prior sample without search, all on the same
+episodes (same env seeds, same planner seeds). MuJoCo runs are evaluated once on the training
+*and* held-out regimes, so ``noise`` and ``extrapolation`` share their evaluations.
+
+Resumable: a finished run on disk with the same model config (``train.MODEL_FIELDS``: env,
+dataset, size, preset, seed, POMDP, all stage settings) is reused whatever its ``--exp-name``,
+a missing one is trained (``--no-train`` prints the commands instead), and ``evaluate`` reuses
+any identical evaluation of the run, so an interrupted table restarts where it stopped.
+
+Writes ``<out>/{table}-{env}.md``, ``.json`` and ``.png``: per row the mean normalized score
++- its standard error over all episodes (pooled over seeds; with several seeds also the
+spread of the seed means), the paired difference I-TAP - H = 0 +- SE, the dataset's own score
+(its ``stats.json``) and the paper's I-TAP number, for reference only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import collect  # noqa: E402
+import config  # noqa: E402
+import data  # noqa: E402
+import envs  # noqa: E402
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+# The paper's I-TAP column (Tables 1-3), quoted for reference: "mean ± spread" as printed.
+PAPER = {
+    ("hopper", "medium-expert"): {0.0: "111.71 ± 0.08", 2.5: "104.45 ± 2.66", 5.0: "82.87 ± 3.55",
+                                  1.25: "106.91 ± 2.17", 3.75: "85.07 ± 3.57", 7.5: "70.43 ± 3.17"},
+    ("hopper", "medium"): {0.0: "81.94 ± 2.14", 2.5: "72.47 ± 2.71", 5.0: "67.80 ± 2.60",
+                           1.25: "74.60 ± 2.46", 3.75: "71.43 ± 2.75", 7.5: "60.88 ± 2.49"},
+    ("hopper", "medium-replay"): {0.0: "86.57 ± 2.03", 2.5: "81.33 ± 2.19", 5.0: "70.67 ± 2.59",
+                                  1.25: "84.43 ± 2.09", 3.75: "75.22 ± 2.72", 7.5: "56.96 ± 3.07"},
+    ("walker2d", "medium-expert"): {0.0: "101.20 ± 1.91", 7.0: "97.29 ± 1.68",
+                                    12.0: "93.50 ± 3.15", 3.5: "98.80 ± 1.00",
+                                    9.5: "94.29 ± 1.97", 15.0: "88.26 ± 3.67"},
+    ("walker2d", "medium"): {0.0: "79.57 ± 1.22", 7.0: "65.85 ± 2.44", 12.0: "60.35 ± 2.73",
+                             3.5: "76.56 ± 1.58", 9.5: "60.22 ± 2.49", 15.0: "54.60 ± 2.52"},
+    ("walker2d", "medium-replay"): {0.0: "75.49 ± 2.52", 7.0: "74.04 ± 1.94",
+                                    12.0: "70.60 ± 3.07", 3.5: "75.11 ± 1.86",
+                                    9.5: "71.90 ± 2.22", 15.0: "60.70 ± 3.11"},
+}  # fmt: skip
+ADROIT_SETTINGS = ("expert", "expert-pomdp", "cloned")
+PAPER_ADROIT = {
+    "pen": ("133.81 ± 5.23", "81.68 ± 9.83", "85.44 ± 8.19"),
+    "door": ("105.98 ± 0.08", "95.05 ± 3.12", "14.17 ± 1.34"),
+    "hammer": ("128.37 ± 0.21", "72.36 ± 8.48", "4.38 ± 1.28"),
+    "relocate": ("109.85 ± 0.88", "52.16 ± 4.46", "0.08 ± 0.02"),
+}
+PAPER |= {(task, s): {0.0: n} for task, nums in PAPER_ADROIT.items()
+          for s, n in zip(ADROIT_SETTINGS, nums)}  # fmt: skip
+TABLES = ("noise", "extrapolation", "adroit")
+ONE_SAMPLE = "n_coarse=1,n_completions=1,tree_depth=1"
+
+
+@dataclass
+class TablesConfig:
+    table: tyro.conf.Positional[Literal["noise", "extrapolation", "adroit"]]
+    """noise (training regimes) | extrapolation (held-out regimes) | adroit."""
+    env: str = "hopper"
+    """hopper | walker2d (noise, extrapolation)."""
+    datasets: tuple[str, ...] = collect.DATASETS
+    """MuJoCo datasets, one row group each."""
+    tasks: tuple[str, ...] = ("pen", "door")
+    """Adroit tasks (adroit): each with expert, expert POMDP and cloned data."""
+    settings: tuple[str, ...] = ADROIT_SETTINGS
+    """Adroit data settings (adroit)."""
+    preset: str = "cpu"
+    seed: int = 0
+    """First training seed."""
+    seeds: int = 1
+    """Training seeds per cell (seed, seed+1, ...; the paper uses 3)."""
+    episodes: int = 0
+    """Paired evaluation episodes per regime and seed (0 = 10 on MuJoCo, 50 on Adroit)."""
+    eval_seed: int = 0
+    """Episode set (env and planner seeds) of the evaluation."""
+    max_steps: int = 0
+    """Cut evaluation episodes at this many steps (0 = the env's horizon)."""
+    train: bool = True
+    """Train the runs that are missing (--no-train: list their commands and stop)."""
+    threads: int = 0
+    """torch CPU threads (1 when another job shares the cores)."""
+    run_dir: str = "runs"
+    data_dir: str = "data"
+    out: str = ""
+    """Where the tables go (default <run-dir>/tables)."""
+
+
+@dataclass
+class Cell:
+    """A row group: one model config (one run per seed), evaluated on ``regimes``."""
+
+    name: str  # dataset, or Adroit data setting
+    env: str
+    args: list[str]  # train.py arguments without --seed
+    regimes: list[float]
+    labels: list[str]  # evaluate --compare labels; labels[0] is I-TAP, labels[1] H = 0
+
+    def train_args(self, cfg: TablesConfig, seed: int) -> list[str]:
+        return [*self.args, "--preset", cfg.preset, "--seed", str(seed), "--run-dir",
+                cfg.run_dir, "--data-dir", cfg.data_dir]  # fmt: skip
+
+
+def cells(cfg: TablesConfig) -> list[Cell]:
+    if cfg.table not in TABLES:
+        raise ValueError(f"unknown table {cfg.table!r}; choose one of {', '.join(TABLES)}")
+    if cfg.table == "adroit":
+        out = []
+        for task in cfg.tasks:
+            if task not in envs.ADROIT:
+                raise ValueError(
+                    f"--tasks takes Adroit tasks ({', '.join(envs.ADROIT)}), not {task}"
+                )
+            for s in cfg.settings:
+                if s not in ADROIT_SETTINGS:
+                    raise ValueError(f"--settings takes {', '.join(ADROIT_SETTINGS)}, not {s}")
+                ds = s.removesuffix("-pomdp")
+                args = ["--env", task, "--dataset", ds, "--exp-name", s]
+                args += ["--pomdp"] if s.endswith("-pomdp") else []
+                out.append(Cell(s, task, args, [0.0], []))
+        return out
+    if cfg.env in envs.ADROIT:
+        raise ValueError(f"{cfg.table} is a Stochastic MuJoCo table; for {cfg.env} use `adroit`")
+    spec = envs.get_spec(cfg.env)
+    for ds in cfg.datasets:
+        if ds not in collect.DATASETS:
+            raise ValueError(f"--datasets takes {', '.join(collect.DATASETS)}, not {ds}")
+    regimes = sorted(spec.train_regimes + spec.heldout_regimes)
+    return [Cell(ds, cfg.env, ["--env", cfg.env, "--dataset", ds, "--exp-name", ds], regimes, [])
+            for ds in cfg.datasets]  # fmt: skip
+
+
+def model_key(tc: config.TrainConfig) -> dict:
+    d = dataclasses.asdict(tc)
+    return json.loads(json.dumps({k: d[k] for k in train.MODEL_FIELDS}))
+
+
+def find_run(want: config.TrainConfig, run_dir: str) -> Path | None:
+    """The newest finished run in ``run_dir`` with ``want``'s model config, if any."""
+    key = model_key(want)
+    found = sorted(Path(run_dir).glob("*/prior.pt"), key=lambda p: p.stat().st_mtime)
+    for p in reversed(found):
+        try:
+            saved = config.load_config(p.parent)
+            config.load_stage(p, finished=True)
+        except (ValueError, FileNotFoundError):
+            continue
+        if model_key(saved) == key:
+            return p.parent
+    return None
+
+
+def get_runs(cfg: TablesConfig, cell: Cell) -> list[Path] | list[str]:
+    """-> one finished run per seed (training the missing ones), or the commands still to run
+    when ``--no-train``."""
+    runs, todo = [], []
+    for seed in range(cfg.seed, cfg.seed + cfg.seeds):
+        args = cell.train_args(cfg, seed)
+        run = find_run(train.parse(args), cfg.run_dir)
+        if run is None and not cfg.train:
+            todo.append("python train.py " + " ".join(args))
+            continue
+        if run is None:
+            print(f"training: python train.py {' '.join(args)}", flush=True)
+            extra = ["--skip-eval"] + (["--threads", str(cfg.threads)] if cfg.threads else [])
+            run = train.main(train.parse(args + extra))[0]
+        else:
+            print(f"reusing {run} for {cell.env} {cell.name} seed {seed}")
+        runs.append(run)
+    return todo or runs
+
+
+def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
+    """Paired evaluation of every seed's run -> per label: scores, success ``(seeds, slots)``."""
+    n = cfg.episodes or (50 if cell.env in envs.ADROIT else 10)
+    settings = config.EvalSettings(regimes=tuple(str(r) for r in cell.regimes), episodes=n,
+                                   seed=cfg.eval_seed, max_steps=cfg.max_steps)  # fmt: skip
+    scores, success, slots = {}, {}, None
+    for run in runs:
+        planner = config.load_config(run).planner
+        cell.labels = [f"tree_depth={planner.tree_depth}", "tree_depth=0"]
+        if cell.env in envs.ADROIT:
+            cell.labels.append(ONE_SAMPLE)
+        sub = "tables" + (f"/seed{cfg.eval_seed}" if cfg.eval_seed else "")
+        res = evaluate.evaluate(run, settings, None, cell.labels, Path(run) / "eval" / sub)
+        slots = np.array(res["slots"])
+        for k, label in enumerate(["I-TAP", "H = 0", "one sample"][: len(cell.labels)]):
+            r = res["settings"][cell.labels[k]]
+            scores.setdefault(label, []).append(envs.normalized_score(cell.env, r["returns"]))
+            success.setdefault(label, []).append(r.get("success_rate", float("nan")))
+    return {"slots": slots, "scores": {k: np.array(v) for k, v in scores.items()},
+            "success": success}  # fmt: skip
+
+
+def mean_se(x: np.ndarray) -> tuple[float, float]:
+    x = np.asarray(x).ravel()
+    return float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def dataset_score(cell: Cell, cfg: TablesConfig, regime: float) -> float:
+    """The dataset's own mean normalized score in ``regime`` (NaN if it has no episodes there)."""
+    size = train.parse(cell.train_args(cfg, cfg.seed)).data_size
+    dataset = cell.name.removesuffix("-pomdp")
+    stats = Path(cfg.data_dir) / data.local_id(cell.env, dataset, size) / "stats.json"
+    if not stats.is_file():
+        return float("nan")
+    per = json.loads(stats.read_text())["regimes"]
+    return per[str(regime)]["score_mean"] if str(regime) in per else float("nan")
+
+
+def rows_of(cfg: TablesConfig, cell: Cell, ev: dict) -> list[dict]:
+    spec = envs.get_spec(cell.env)
+    keep = {"noise": spec.train_regimes, "extrapolation": spec.heldout_regimes}.get(
+        cfg.table, (0.0,)
+    )
+    rows = []
+    for r in [r for r in cell.regimes if r in keep]:
+        m = ev["slots"] == r
+        row = {"env": cell.env, "data": cell.name, "regime": r, "seeds": cfg.seeds,
+               "episodes": int(m.sum()) * cfg.seeds}  # fmt: skip
+        for label, s in ev["scores"].items():
+            row[label] = mean_se(s[:, m])
+            row[f"{label} seed means"] = s[:, m].mean(1).tolist()
+        row["I-TAP - H = 0"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m])
+        if cell.env in envs.ADROIT:
+            row["success"] = {k: float(np.mean(v)) for k, v in ev["success"].items()}
+        row["dataset"] = dataset_score(cell, cfg, r)
+        row["paper"] = PAPER.get((cell.env, cell.name), {}).get(r, "")
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict], adroit: bool) -> str:
+    pm = lambda v: f"{v[0]:.1f} ± {v[1]:.1f}"
+    cols = ["I-TAP", "H = 0"] + (["one sample"] if adroit else [])
+    head = [
+        "task" if adroit else "dataset",
+        "data" if adroit else "regime",
+        *cols,
+        "I-TAP − H = 0 (paired)",
+    ] + (["success (I-TAP / H = 0)"] if adroit else [])
+    head += ["dataset", "paper I-TAP"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for r in rows:
+        cells_ = [r["env"] if adroit else r["data"], r["data"] if adroit else str(r["regime"])]
+        cells_ += [pm(r[c]) for c in cols] + [pm(r["I-TAP - H = 0"])]
+        if adroit:
+            cells_.append(f"{r['success']['I-TAP']:.2f} / {r['success']['H = 0']:.2f}")
+        cells_ += ["—" if np.isnan(r["dataset"]) else f"{r['dataset']:.1f}", r["paper"] or "—"]
+        lines.append("| " + " | ".join(cells_) + " |")
+    if rows and rows[0]["seeds"] > 1:
+        lines.append("\nseed means (I-TAP): " + "; ".join(
+            f"{r['data']} {r['regime']}: " + " / ".join(f"{x:.1f}" for x in r["I-TAP seed means"])
+            for r in rows))  # fmt: skip
+    n = {r["episodes"] for r in rows}
+    lines.append(f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
+                 f"({rows[0]['seeds'] if rows else 0} training seed(s)); the paper's numbers "
+                 "are its own, for reference")  # fmt: skip
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(2 + 0.9 * len(rows), 3.4))
+    for i, label in enumerate(["I-TAP", "H = 0"]):
+        ax.bar(x + (i - 0.5) * 0.38, [r[label][0] for r in rows], 0.38,
+               yerr=[r[label][1] for r in rows], capsize=3, label=label)  # fmt: skip
+    ax.scatter(x, [r["dataset"] for r in rows], marker="_", s=400, c="k", label="dataset", zorder=3)
+    paper = [float(r["paper"].split(" ")[0]) if r["paper"] else np.nan for r in rows]
+    ax.scatter(x, paper, marker="x", c="r", label="paper I-TAP", zorder=3)
+    adroit = rows and rows[0]["env"] in envs.ADROIT
+    names = [f"{r['env']}\n{r['data']}" if adroit else f"{r['data']}\n{r['regime']}" for r in rows]
+    ax.set_xticks(x, names, fontsize=7)
+    ax.set_ylabel("D4RL normalized score")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(cfg: TablesConfig) -> dict:
+    todo, rows = [], []
+    plan = cells(cfg)
+    for k, cell in enumerate(plan):
+        print(f"[{k + 1}/{len(plan)}] {cell.env} {cell.name}", flush=True)
+        runs = get_runs(cfg, cell)
+        if runs and isinstance(runs[0], str):
+            todo += runs
+            continue
+        rows += rows_of(cfg, cell, evaluate_cell(cfg, cell, runs))
+    if todo:
+        raise ValueError("runs missing (drop --no-train to train them):\n  " + "\n  ".join(todo))
+    name = cfg.table if cfg.table == "adroit" else f"{cfg.table}-{cfg.env}"
+    out = Path(cfg.out or Path(cfg.run_dir) / "tables")
+    out.mkdir(parents=True, exist_ok=True)
+    md = markdown(rows, cfg.table == "adroit")
+    data.atomic_write_text(out / f"{name}.json", json.dumps({"rows": rows}, indent=1))
+    data.atomic_write_text(out / f"{name}.md", md + "\n")
+    plot(rows, out / f"{name}.png", f"{name} ({cfg.preset} preset)")
+    print(md)
+    print(f"wrote {out}/{name}.md, .json, .png")
+    return {"rows": rows, "out": out}
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(TablesConfig))
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"error: {e}")
