@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -86,6 +87,8 @@ class TablesConfig:
     settings: tuple[str, ...] = ADROIT_SETTINGS
     """Adroit data settings (adroit)."""
     preset: str = "cpu"
+    data_size: int = 0
+    """Transitions per dataset (0 = train.py's default: 1M MuJoCo, 200k Adroit)."""
     seed: int = 0
     """First training seed."""
     seeds: int = 1
@@ -114,10 +117,10 @@ class Cell:
     env: str
     args: list[str]  # train.py arguments without --seed
     regimes: list[float]
-    labels: list[str]  # evaluate --compare labels; labels[0] is I-TAP, labels[1] H = 0
 
     def train_args(self, cfg: TablesConfig, seed: int) -> list[str]:
-        return [*self.args, "--preset", cfg.preset, "--seed", str(seed), "--run-dir",
+        size = ["--data-size", str(cfg.data_size)] if cfg.data_size else []
+        return [*self.args, *size, "--preset", cfg.preset, "--seed", str(seed), "--run-dir",
                 cfg.run_dir, "--data-dir", cfg.data_dir]  # fmt: skip
 
 
@@ -137,7 +140,7 @@ def cells(cfg: TablesConfig) -> list[Cell]:
                 ds = s.removesuffix("-pomdp")
                 args = ["--env", task, "--dataset", ds, "--exp-name", s]
                 args += ["--pomdp"] if s.endswith("-pomdp") else []
-                out.append(Cell(s, task, args, [0.0], []))
+                out.append(Cell(s, task, args, [0.0]))
         return out
     if cfg.env in envs.ADROIT:
         raise ValueError(f"{cfg.table} is a Stochastic MuJoCo table; for {cfg.env} use `adroit`")
@@ -146,7 +149,7 @@ def cells(cfg: TablesConfig) -> list[Cell]:
         if ds not in collect.DATASETS:
             raise ValueError(f"--datasets takes {', '.join(collect.DATASETS)}, not {ds}")
     regimes = sorted(spec.train_regimes + spec.heldout_regimes)
-    return [Cell(ds, cfg.env, ["--env", cfg.env, "--dataset", ds, "--exp-name", ds], regimes, [])
+    return [Cell(ds, cfg.env, ["--env", cfg.env, "--dataset", ds, "--exp-name", ds], regimes)
             for ds in cfg.datasets]  # fmt: skip
 
 
@@ -182,8 +185,7 @@ def get_runs(cfg: TablesConfig, cell: Cell) -> list[Path] | list[str]:
             continue
         if run is None:
             print(f"training: python train.py {' '.join(args)}", flush=True)
-            extra = ["--skip-eval"] + (["--threads", str(cfg.threads)] if cfg.threads else [])
-            run = train.main(train.parse(args + extra))[0]
+            run = train.main(train.parse([*args, "--skip-eval"]))[0]
         else:
             print(f"reusing {run} for {cell.env} {cell.name} seed {seed}")
         runs.append(run)
@@ -197,17 +199,16 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
                                    seed=cfg.eval_seed, max_steps=cfg.max_steps)  # fmt: skip
     scores, success, slots = {}, {}, None
     for run in runs:
-        planner = config.load_config(run).planner
-        cell.labels = [f"tree_depth={planner.tree_depth}", "tree_depth=0"]
-        if cell.env in envs.ADROIT:
-            cell.labels.append(ONE_SAMPLE)
+        # I-TAP (the run's own search depth), H = 0, and on Adroit one sample without search
+        labels = [f"tree_depth={config.load_config(run).planner.tree_depth}", "tree_depth=0"]
+        labels += [ONE_SAMPLE] if cell.env in envs.ADROIT else []
         sub = "tables" + (f"/seed{cfg.eval_seed}" if cfg.eval_seed else "")
-        res = evaluate.evaluate(run, settings, None, cell.labels, Path(run) / "eval" / sub)
+        res = evaluate.evaluate(run, settings, None, labels, Path(run) / "eval" / sub)
         slots = np.array(res["slots"])
-        for k, label in enumerate(["I-TAP", "H = 0", "one sample"][: len(cell.labels)]):
-            r = res["settings"][cell.labels[k]]
-            scores.setdefault(label, []).append(envs.normalized_score(cell.env, r["returns"]))
-            success.setdefault(label, []).append(r.get("success_rate", float("nan")))
+        for label, column in zip(labels, ["I-TAP", "H = 0", "one sample"]):
+            r = res["settings"][label]
+            scores.setdefault(column, []).append(envs.normalized_score(cell.env, r["returns"]))
+            success.setdefault(column, []).append(r.get("success_rate", float("nan")))
     return {"slots": slots, "scores": {k: np.array(v) for k, v in scores.items()},
             "success": success}  # fmt: skip
 
@@ -305,6 +306,8 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 
 
 def main(cfg: TablesConfig) -> dict:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     todo, rows = [], []
     plan = cells(cfg)
     for k, cell in enumerate(plan):

@@ -1,7 +1,10 @@
 """Adroit from the committed DAPG policies: expert / cloned / human data, presets, one command."""
 
+import importlib.util
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +15,8 @@ import config
 import data
 import envs
 import train
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_dapg_policy_is_the_documented_forward_pass():
@@ -99,3 +104,22 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path):
     res = json.loads((run / "eval/results.json").read_text())
     assert 0.0 <= res["settings"]["default"]["success_rate"] <= 1.0
     assert (tmp_path / "data" / data.local_id("pen", "expert", 300) / "stats.json").is_file()
+
+
+def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path):
+    spec = importlib.util.spec_from_file_location("tables", ROOT / "bench/tables.py")
+    t = importlib.util.module_from_spec(spec)
+    sys.modules["tables"] = t
+    spec.loader.exec_module(t)
+    cfg, report = door_data
+    kw = dict(tasks=("door",), settings=("expert-pomdp",), preset="tiny", data_size=400,
+              episodes=2, max_steps=8, data_dir=cfg.data_dir, run_dir=str(tmp_path))  # fmt: skip
+    (row,) = t.main(t.TablesConfig("adroit", **kw))["rows"]
+    (run,) = tmp_path.glob("door__expert-pomdp__0__*")
+    assert config.load_config(run).pomdp
+    assert set(row) >= {"I-TAP", "H = 0", "one sample", "success"}
+    assert all(0.0 <= v <= 1.0 for v in row["success"].values())
+    assert row["dataset"] == pytest.approx(report["expert"]["regimes"]["0.0"]["score_mean"])
+    assert row["paper"] == "95.05 ± 3.12"
+    again = t.main(t.TablesConfig("adroit", **kw, train=False))["rows"]  # reused, not retrained
+    assert again == [row] and len(list(tmp_path.glob("door__*"))) == 1
