@@ -230,25 +230,41 @@ def dataset_score(cell: Cell, cfg: TablesConfig, regime: float) -> float:
 
 
 def rows_of(cfg: TablesConfig, cell: Cell, ev: dict) -> list[dict]:
+    """One row per regime of the table, then (several regimes) their mean over all episodes."""
     spec = envs.get_spec(cell.env)
     keep = {"noise": spec.train_regimes, "extrapolation": spec.heldout_regimes}.get(
         cfg.table, (0.0,)
     )
-    rows = []
-    for r in [r for r in cell.regimes if r in keep]:
-        m = ev["slots"] == r
-        row = {"env": cell.env, "data": cell.name, "regime": r, "seeds": cfg.seeds,
-               "episodes": int(m.sum()) * cfg.seeds}  # fmt: skip
-        for label, s in ev["scores"].items():
-            row[label] = mean_se(s[:, m])
-            row[f"{label} seed means"] = s[:, m].mean(1).tolist()
-        row["I-TAP - H = 0"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m])
-        if cell.env in envs.ADROIT:
-            row["success"] = {k: float(np.mean(v)) for k, v in ev["success"].items()}
-        row["dataset"] = dataset_score(cell, cfg, r)
-        row["paper"] = PAPER.get((cell.env, cell.name), {}).get(r, "")
-        rows.append(row)
+    regimes = [r for r in cell.regimes if r in keep]
+    paper = PAPER.get((cell.env, cell.name), {})
+    rows = [
+        summary_row(
+            cfg, cell, ev, ev["slots"] == r, r, dataset_score(cell, cfg, r), paper.get(r, "")
+        )
+        for r in regimes
+    ]
+    if len(regimes) > 1:
+        m = np.isin(ev["slots"], regimes)
+        ds = [row["dataset"] for row in rows]
+        nums = [float(paper[r].split(" ")[0]) for r in regimes if r in paper]
+        mean_paper = f"{np.mean(nums):.2f}" if len(nums) == len(regimes) else ""
+        ds_mean = float(np.mean(ds)) if not np.isnan(ds).any() else float("nan")
+        rows.append(summary_row(cfg, cell, ev, m, "mean", ds_mean, mean_paper))
     return rows
+
+
+def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str) -> dict:
+    """Scores of the episodes ``m`` (slots): mean +- SE pooled over seeds, seed means, paired."""
+    row = {"env": cell.env, "data": cell.name, "regime": regime, "seeds": cfg.seeds,
+           "episodes": int(m.sum()) * cfg.seeds}  # fmt: skip
+    for label, s in ev["scores"].items():
+        row[label] = mean_se(s[:, m])
+        row[f"{label} seed means"] = s[:, m].mean(1).tolist()
+    row["I-TAP - H = 0"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m])
+    if cell.env in envs.ADROIT:
+        row["success"] = {k: float(np.mean(v)) for k, v in ev["success"].items()}
+    row["dataset"], row["paper"] = dataset, paper
+    return row
 
 
 def markdown(rows: list[dict], adroit: bool) -> str:

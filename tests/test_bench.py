@@ -63,18 +63,23 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
     noise = t.main(t.TablesConfig("noise", **cfg))
     assert f"reusing {tiny_run}" in capsys.readouterr().out  # same model config, other exp name
     assert sorted(runs.glob("*/prior.pt")) == [tiny_run / "prior.pt"]  # nothing retrained
-    assert [r["regime"] for r in noise["rows"]] == [0.0, 2.5, 5.0]
+    assert [r["regime"] for r in noise["rows"]] == [0.0, 2.5, 5.0, "mean"]
     extra = t.main(t.TablesConfig("extrapolation", **cfg))
     assert "reusing the identical evaluation" in capsys.readouterr().out  # shared evaluation
-    assert [r["regime"] for r in extra["rows"]] == [1.25, 3.75, 7.5]
+    assert [r["regime"] for r in extra["rows"]] == [1.25, 3.75, 7.5, "mean"]
     res = json.loads((tiny_run / "eval/tables/results.json").read_text())
     a, b = (np.array(res["settings"][k]["returns"]) for k in ("tree_depth=2", "tree_depth=0"))
     slots = np.array(res["slots"])
-    for row in noise["rows"] + extra["rows"]:
-        m = slots == row["regime"]
-        d = envs.normalized_score("hopper", a[m]) - envs.normalized_score("hopper", b[m])
-        assert row["I-TAP - H = 0"][0] == pytest.approx(d.mean())
-        assert row["paper"] == t.PAPER[("hopper", "medium")][row["regime"]]
+    paper = t.PAPER[("hopper", "medium")]
+    for table in (noise, extra):
+        regimes = [r["regime"] for r in table["rows"][:-1]]
+        for row in table["rows"]:
+            m = np.isin(slots, regimes) if row["regime"] == "mean" else slots == row["regime"]
+            d = envs.normalized_score("hopper", a[m]) - envs.normalized_score("hopper", b[m])
+            assert row["I-TAP - H = 0"][0] == pytest.approx(d.mean())
+            assert row["episodes"] == m.sum()
+        want = np.mean([float(paper[r].split()[0]) for r in regimes])
+        assert [r["paper"] for r in table["rows"]] == [*(paper[r] for r in regimes), f"{want:.2f}"]
     md = (runs / "tables/noise-hopper.md").read_text()
-    assert md.count("\n| medium |") == 3 and "81.94 ± 2.14" in md
+    assert md.count("\n| medium |") == 4 and "81.94 ± 2.14" in md
     assert (runs / "tables/noise-hopper.png").is_file()
