@@ -171,6 +171,8 @@ def make_env(
     if render_size and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         os.environ["MUJOCO_GL"] = "egl"  # headless; gymnasium reads it at the first render
     view = dict(render_mode="rgb_array", width=render_size, height=render_size)
+    if name not in ADROIT:
+        view["camera_name"] = "track"  # the model's camera that follows the torso
     env = gym.make(spec.gym_id, max_episode_steps=spec.max_steps, **(view if render_size else {}))
     if pomdp:
         if not spec.pomdp_mask:

@@ -389,7 +389,7 @@ def frame_strip(rows, path: Path, title: str, columns: int = 8) -> None:
             ax.imshow(frames[k][1])
             ax.set_xticks([]), ax.set_yticks([])
             ax.set_xlabel(f"t = {ts[k]}", fontsize=7)
-        ax_row[0].set_ylabel(label, fontsize=7)
+        ax_row[0].set_title(label, fontsize=8, loc="left")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
