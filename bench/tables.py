@@ -292,7 +292,7 @@ def markdown(rows: list[dict], adroit: bool) -> str:
     n = {r["episodes"] for r in rows}
     lines.append(f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
                  f"({rows[0]['seeds'] if rows else 0} training seed(s)); the paper's numbers "
-                 "are its own, for reference")  # fmt: skip
+                 "are its own, for reference (a mean row averages its rows above)")  # fmt: skip
     return "\n".join(lines)
 
 
