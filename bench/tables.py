@@ -13,8 +13,9 @@ episodes (same env seeds, same planner seeds). MuJoCo runs are evaluated once on
 
 Resumable: a finished run on disk with the same model config (``train.MODEL_FIELDS``: env,
 dataset, size, preset, seed, POMDP, all stage settings) is reused whatever its ``--exp-name``,
-a missing one is trained (``--no-train`` prints the commands instead), and ``evaluate`` reuses
-any identical evaluation of the run, so an interrupted table restarts where it stopped.
+a missing one is trained (``--no-train``: the table of the runs on disk, with the commands of
+the missing ones), and ``evaluate`` reuses any identical evaluation of the run, so an
+interrupted table restarts where it stopped.
 
 Writes ``<out>/{table}-{env}.md``, ``.json`` and ``.png``: per row the mean normalized score
 +- its standard error over all episodes (pooled over seeds; with several seeds also the
@@ -100,7 +101,8 @@ class TablesConfig:
     max_steps: int = 0
     """Cut evaluation episodes at this many steps (0 = the env's horizon)."""
     train: bool = True
-    """Train the runs that are missing (--no-train: list their commands and stop)."""
+    """Train the runs that are missing (--no-train: report the runs on disk and list the
+    commands of the others)."""
     threads: int = 0
     """torch CPU threads (1 when another job shares the cores)."""
     run_dir: str = "runs"
@@ -333,18 +335,23 @@ def main(cfg: TablesConfig) -> dict:
             todo += runs
             continue
         rows += rows_of(cfg, cell, evaluate_cell(cfg, cell, runs))
-    if todo:
-        raise ValueError("runs missing (drop --no-train to train them):\n  " + "\n  ".join(todo))
+    if todo and not rows:
+        raise ValueError("no run of this table is on disk; train them (drop --no-train) or "
+                         "run:\n  " + "\n  ".join(todo))  # fmt: skip
     name = cfg.table if cfg.table == "adroit" else f"{cfg.table}-{cfg.env}"
     out = Path(cfg.out or Path(cfg.run_dir) / "tables")
     out.mkdir(parents=True, exist_ok=True)
     md = markdown(rows, cfg.table == "adroit")
-    data.atomic_write_text(out / f"{name}.json", json.dumps({"rows": rows}, indent=1))
+    if todo:  # --no-train: the cells on disk, and the commands of the others
+        md += "\n\nnot run yet:\n\n```bash\n" + "\n".join(todo) + "\n```"
+    data.atomic_write_text(
+        out / f"{name}.json", json.dumps({"rows": rows, "missing": todo}, indent=1)
+    )
     data.atomic_write_text(out / f"{name}.md", md + "\n")
     plot(rows, out / f"{name}.png", f"{name} ({cfg.preset} preset)")
     print(md)
     print(f"wrote {out}/{name}.md, .json, .png")
-    return {"rows": rows, "out": out}
+    return {"rows": rows, "missing": todo, "out": out}
 
 
 if __name__ == "__main__":

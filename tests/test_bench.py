@@ -60,6 +60,10 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
                run_dir=str(runs), data_dir=str(data_dir))  # fmt: skip
     with pytest.raises(ValueError, match="python train.py --env hopper --dataset medium-replay"):
         t.main(t.TablesConfig("noise", **{**cfg, "datasets": ("medium-replay",)}, train=False))
+    part = t.main(t.TablesConfig("noise", **{**cfg, "datasets": ("medium", "medium-replay")},
+                                 train=False))  # fmt: skip
+    assert {r["data"] for r in part["rows"]} == {"medium"} and len(part["missing"]) == 1
+    assert "not run yet" in (runs / "tables/noise-hopper.md").read_text()
     noise = t.main(t.TablesConfig("noise", **cfg))
     assert f"reusing {tiny_run}" in capsys.readouterr().out  # same model config, other exp name
     assert sorted(runs.glob("*/prior.pt")) == [tiny_run / "prior.pt"]  # nothing retrained
