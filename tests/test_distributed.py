@@ -1,6 +1,7 @@
 """torchrun: two gloo processes on the CPU train one run whose ranks stay bit-identical."""
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -29,9 +30,16 @@ def torchrun(*args):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
            "2", "train.py", *args]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
-    return r
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env, start_new_session=True)  # fmt: skip
+    try:
+        out, err = p.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)  # the launcher and both ranks, no orphans left
+        out, err = p.communicate()
+        pytest.fail("torchrun did not finish in 300 s (deadlock?):\n" + err[-4000:])
+    assert p.returncode == 0, out[-2000:] + err[-4000:]
+    return subprocess.CompletedProcess(cmd, p.returncode, out, err)
 
 
 def tiny(d4rl_file, runs, *extra):
