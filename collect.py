@@ -455,15 +455,7 @@ def build_datasets(cfg: CollectConfig) -> dict:
         actor = load_actor(pdir / f"{snapshot}.pt")
         return rollout(cfg.env, [actor], regimes, steps, None, n, seed, snapshot)
 
-    parts = {}
-    if "medium" in wanted:
-        parts["medium"] = episodes_of(medium, per_regime, cfg.seed)
-    if "medium-expert" in wanted:
-        half = per_regime // 2
-        parts["medium-expert"] = episodes_of(medium, half, cfg.seed) + episodes_of(
-            expert, per_regime - half, cfg.seed + 1
-        )
-    if "medium-replay" in wanted:
+    def medium_replay() -> list[data.Episode]:
         # NOTE(deviation): D4RL's medium-replay is the SAC replay buffer itself. We keep only
         # actor snapshots (small enough to commit), so we roll out every snapshot up to the
         # medium one for an equal share of the steps (stochastic actions, like the online
@@ -471,17 +463,30 @@ def build_datasets(cfg: CollectConfig) -> dict:
         upto = names[: names.index(medium) + 1]
         actors = [load_actor(pdir / f"{s}.pt") for s in upto]
         steps = max(1, per_regime // len(upto))
-        parts["medium-replay"] = rollout(
+        return rollout(
             cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay"
         )
-    return write_datasets(cfg, parts, "SAC snapshots")
+
+    half = per_regime // 2
+    makers = {
+        "medium": lambda: episodes_of(medium, per_regime, cfg.seed),
+        "medium-expert": lambda: (
+            episodes_of(medium, half, cfg.seed)
+            + episodes_of(expert, per_regime - half, cfg.seed + 1)
+        ),
+        "medium-replay": medium_replay,
+    }
+    return write_datasets(cfg, {d: makers[d] for d in makers if d in wanted}, "SAC snapshots")
 
 
 def write_datasets(cfg: CollectConfig, parts: dict, algorithm: str) -> dict:
-    """Each dataset as a local Minari dataset plus its ``stats.json``; prints the table."""
+    """Each dataset as a local Minari dataset plus its ``stats.json``; prints the table.
+    ``parts`` maps a dataset name to its episodes, or to a function making them: each dataset
+    is then written as soon as it is rolled out (a later one failing keeps the earlier)."""
     command = "python " + " ".join(sys.argv)
     report = {}
     for d, eps in parts.items():
+        eps = eps() if callable(eps) else eps
         path = data.write_minari(
             data.local_id(cfg.env, d, cfg.size),
             eps,
