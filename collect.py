@@ -42,6 +42,9 @@ import data
 import envs
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
+SAC_BUDGET = {"hopper": (120_000, 10_000), "walker2d": (300_000, 20_000)}
+"""SAC steps per regime and snapshot spacing of the committed policies (Walker2d needs more:
+at 120k steps its best snapshot scored 24.7 normalized, at 300k 61.4)."""
 DATASETS = ("medium", "medium-replay", "medium-expert")
 ADROIT_DATASETS = ("expert", "cloned", "human")
 
@@ -55,10 +58,12 @@ class CollectConfig:
     only) | all (Adroit)."""
     retrain: bool = False
     """Train new behavior policies with SAC (slow) instead of using the committed ones."""
-    steps_per_regime: int = 120_000
-    """SAC environment steps per training regime (--retrain)."""
-    snapshot_every: int = 10_000
-    """Keep an actor snapshot every this many steps per regime (--retrain)."""
+    steps_per_regime: int = 0
+    """SAC environment steps per training regime (--retrain; 0 = the committed policies'
+    budget: 120k Hopper, 300k Walker2d)."""
+    snapshot_every: int = 0
+    """Keep an actor snapshot every this many steps per regime (--retrain; 0 = 10k Hopper,
+    20k Walker2d)."""
     size: int = 0
     """Transitions per dataset (0 = the default: 1M pooled Stochastic MuJoCo, a third per
     regime; 200k for Adroit)."""
@@ -114,6 +119,10 @@ def train_policies(cfg: CollectConfig) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     spec = envs.get_spec(cfg.env)
+    if cfg.env not in SAC_BUDGET:
+        raise ValueError(f"--retrain trains SAC for {', '.join(SAC_BUDGET)}, not {cfg.env}")
+    steps, every = SAC_BUDGET[cfg.env]
+    steps, every = cfg.steps_per_regime or steps, cfg.snapshot_every or every
     out = Path(cfg.policy_dir) / cfg.env
     out.mkdir(parents=True, exist_ok=True)
     regimes = spec.train_regimes
@@ -131,12 +140,12 @@ def train_policies(cfg: CollectConfig) -> None:
     class Snapshots(BaseCallback):
         def _on_step(self) -> bool:
             step = self.num_timesteps // len(regimes)
-            if step % cfg.snapshot_every < 1:
+            if step % every < 1:
                 save_snapshot(self.model.actor, out / f"snapshot_{step:07d}.pt")
             return True
 
     save_snapshot(model.actor, out / f"snapshot_{0:07d}.pt")
-    model.learn(cfg.steps_per_regime * len(regimes), callback=Snapshots(), progress_bar=True)
+    model.learn(steps * len(regimes), callback=Snapshots(), progress_bar=True)
     score_snapshots(cfg)
 
 
