@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -255,9 +254,7 @@ def score_snapshots(cfg: CollectConfig) -> dict:
             "per_regime": {str(r): float(np.mean(v)) for r, v in per.items()},
         }
         print(f"{p.stem}: normalized {scores[p.stem]['mean']:.1f} {scores[p.stem]['per_regime']}")
-    tmp = out / "snapshots.json.tmp"
-    tmp.write_text(json.dumps(scores, indent=1))
-    os.replace(tmp, out / "snapshots.json")
+    data.atomic_write_text(out / "snapshots.json", json.dumps(scores, indent=1))
     return scores
 
 
@@ -504,7 +501,7 @@ def write_datasets(cfg: CollectConfig, parts: dict, algorithm: str) -> dict:
             description=f"I-TAP {cfg.env} {d}: {command}",
         )
         report[d] = dataset_report(cfg.env, eps, command)
-        (path / "stats.json").write_text(json.dumps(report[d], indent=1))
+        data.atomic_write_text(path / "stats.json", json.dumps(report[d], indent=1))
         print(f"wrote {path}")
     print(markdown_report(cfg.env, report))
     return report

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -272,9 +271,7 @@ def from_dict(cls, d, where: str):
 
 
 def save_config(cfg: TrainConfig, run: Path) -> None:
-    tmp = Path(run) / "config.json.tmp"
-    tmp.write_text(json.dumps(asdict(cfg), indent=1))
-    os.replace(tmp, Path(run) / "config.json")
+    data.atomic_write_text(Path(run) / "config.json", json.dumps(asdict(cfg), indent=1))
 
 
 def load_config(run: str | Path) -> TrainConfig:

@@ -216,6 +216,12 @@ def run_episodes(
             "decision_seconds": times, "frames": frames}  # fmt: skip
 
 
+def standard_error(x) -> float:
+    """Standard error of the mean of ``x`` (0 for a single value)."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
 def summarize(name: str, regimes, returns) -> dict:
     """Normalized score mean +- standard error per regime and over all episodes."""
     scores = envs.normalized_score(name, returns)
@@ -225,7 +231,7 @@ def summarize(name: str, regimes, returns) -> dict:
         s = scores[regimes == r]
         out["per_regime"][str(r)] = {
             "mean": float(s.mean()),
-            "se": float(s.std(ddof=1) / np.sqrt(len(s))) if len(s) > 1 else 0.0,
+            "se": standard_error(s),
             "n": int(len(s)),
             "scores": s.tolist(),
         }
@@ -335,10 +341,12 @@ def record_videos(
     name = run.cfg.env
     base = planner or run.cfg.planner
     _, slots, seeds = episode_slots(name, settings)
-    first = sorted({r: i for i, r in reversed(list(enumerate(slots)))}.values())
+    first = [slots.index(r) for r in dict.fromkeys(slots)]  # each regime's first slot
     out = Path(out_dir or results_dir(run_dir, settings, "video"))
     out.mkdir(parents=True, exist_ok=True)
-    dt = envs.make_env(name).unwrapped.dt
+    probe = envs.make_env(name)
+    dt = probe.unwrapped.dt  # seconds per env step, for the GIFs' frame rate
+    probe.close()
     rows = {}
     for label in list(compare) or ["default"]:
         pcfg = base if label == "default" else apply_overrides(base, label)
@@ -425,16 +433,11 @@ def paired_differences(name, slots, results, labels) -> dict:
     for label in labels[1:]:
         d = envs.normalized_score(name, results["settings"][label]["returns"]) - base
         per = {
-            str(r): {
-                "mean": float(d[slots == r].mean()),
-                "se": float(d[slots == r].std(ddof=1) / np.sqrt((slots == r).sum()))
-                if (slots == r).sum() > 1
-                else 0.0,
-            }
+            str(r): {"mean": float(d[slots == r].mean()), "se": standard_error(d[slots == r])}
             for r in sorted(set(slots.tolist()))
         }
-        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
-        out[f"{label} - {labels[0]}"] = {"mean": float(d.mean()), "se": se, "per_regime": per}
+        out[f"{label} - {labels[0]}"] = {"mean": float(d.mean()), "se": standard_error(d),
+                                          "per_regime": per}  # fmt: skip
     return out
 
 

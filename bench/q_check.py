@@ -157,7 +157,7 @@ def report(d) -> dict:
     mean_kid = (kids_Q * valid).sum(1) / np.maximum(n_kids, 1)
     best_kid = np.where(valid, kids_Q, -np.inf).max(1)
     executed = kids_Q[rows, ex]
-    se = lambda x: x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
+    se = evaluate.standard_error
     out = {
         "states": P,
         "root_children": float(n_kids.mean()),

@@ -165,13 +165,12 @@ def find_run(want: config.TrainConfig, run_dir: str) -> Path | None:
     key = model_key(want)
     found = sorted(Path(run_dir).glob("*/prior.pt"), key=lambda p: p.stat().st_mtime)
     for p in reversed(found):
-        try:
-            saved = config.load_config(p.parent)
-            config.load_stage(p, finished=True)
+        try:  # the config first: only a matching run's checkpoint is opened
+            if model_key(config.load_config(p.parent)) == key:
+                config.load_stage(p, finished=True)
+                return p.parent
         except (ValueError, FileNotFoundError):
             continue
-        if model_key(saved) == key:
-            return p.parent
     return None
 
 
@@ -216,19 +215,18 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
 
 
 def mean_se(x: np.ndarray) -> tuple[float, float]:
-    x = np.asarray(x).ravel()
-    return float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+    return float(np.mean(x)), evaluate.standard_error(x)
 
 
-def dataset_score(cell: Cell, cfg: TablesConfig, regime: float) -> float:
-    """The dataset's own mean normalized score in ``regime`` (NaN if it has no episodes there)."""
+def dataset_scores(cell: Cell, cfg: TablesConfig) -> dict:
+    """The dataset's own mean normalized score per regime (``{}`` without its stats.json)."""
     size = train.parse(cell.train_args(cfg, cfg.seed)).data_size
     dataset = cell.name.removesuffix("-pomdp")
     stats = Path(cfg.data_dir) / data.local_id(cell.env, dataset, size) / "stats.json"
     if not stats.is_file():
-        return float("nan")
+        return {}
     per = json.loads(stats.read_text())["regimes"]
-    return per[str(regime)]["score_mean"] if str(regime) in per else float("nan")
+    return {float(r): v["score_mean"] for r, v in per.items()}
 
 
 def rows_of(cfg: TablesConfig, cell: Cell, ev: dict) -> list[dict]:
@@ -238,11 +236,9 @@ def rows_of(cfg: TablesConfig, cell: Cell, ev: dict) -> list[dict]:
         cfg.table, (0.0,)
     )
     regimes = [r for r in cell.regimes if r in keep]
-    paper = PAPER.get((cell.env, cell.name), {})
+    paper, own = PAPER.get((cell.env, cell.name), {}), dataset_scores(cell, cfg)
     rows = [
-        summary_row(
-            cfg, cell, ev, ev["slots"] == r, r, dataset_score(cell, cfg, r), paper.get(r, "")
-        )
+        summary_row(cfg, cell, ev, ev["slots"] == r, r, own.get(r, float("nan")), paper.get(r, ""))
         for r in regimes
     ]
     if len(regimes) > 1:
