@@ -8,8 +8,10 @@
 A cell is one ``train.py`` run per training seed (``--preset``, cpu by default) and one
 paired evaluation of it (``evaluate.evaluate`` with ``compare``): I-TAP with the run's own
 planner, its H = 0 ablation and, on Adroit, one prior sample without search, all on the same
-episodes (same env seeds, same planner seeds). MuJoCo runs are evaluated once on the training
-*and* held-out regimes, so ``noise`` and ``extrapolation`` share their evaluations.
+episodes (same env seeds, same planner seeds); on Adroit also the DAPG expert that made the
+data (its mean action, full observations) on those episodes, the reference an imitation
+should reach. MuJoCo runs are evaluated once on the training *and* held-out regimes, so
+``noise`` and ``extrapolation`` share their evaluations.
 
 Resumable: a finished run on disk with the same model config (``train.MODEL_FIELDS``: env,
 dataset, size, preset, seed, POMDP, all stage settings) is reused whatever its ``--exp-name``,
@@ -198,20 +200,39 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
     n = cfg.episodes or (50 if cell.env in envs.ADROIT else 10)
     settings = config.EvalSettings(regimes=tuple(str(r) for r in cell.regimes), episodes=n,
                                    seed=cfg.eval_seed, max_steps=cfg.max_steps)  # fmt: skip
-    scores, success, slots = {}, {}, None
+    scores, success, slots, seeds = {}, {}, None, None
     for run in runs:
         # I-TAP (the run's own search depth), H = 0, and on Adroit one sample without search
         labels = [f"tree_depth={config.load_config(run).planner.tree_depth}", "tree_depth=0"]
         labels += [ONE_SAMPLE] if cell.env in envs.ADROIT else []
         sub = "tables" + (f"/seed{cfg.eval_seed}" if cfg.eval_seed else "")
         res = evaluate.evaluate(run, settings, None, labels, Path(run) / "eval" / sub)
-        slots = np.array(res["slots"])
+        slots, seeds = np.array(res["slots"]), res["episodes_key"]["seeds"]
         for label, column in zip(labels, ["I-TAP", "H = 0", "one sample"]):
             r = res["settings"][label]
             scores.setdefault(column, []).append(envs.normalized_score(cell.env, r["returns"]))
             success.setdefault(column, []).append(r.get("success_rate", float("nan")))
+    if cell.env in envs.ADROIT:  # the same episodes for every seed's run: one rollout
+        returns, solved = expert_reference(cell.env, seeds, cfg.max_steps)
+        scores["expert"] = np.tile(envs.normalized_score(cell.env, returns), (len(runs), 1))
+        success["expert"] = [float(solved.mean())] * len(runs)
     return {"slots": slots, "scores": {k: np.array(v) for k, v in scores.items()},
             "success": success}  # fmt: skip
+
+
+def expert_reference(task: str, seeds, max_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and success ``(N,)`` of the DAPG expert's mean action on the episodes ``seeds``
+    (env reset seeds, as in ``evaluate``), with full observations even for a POMDP cell."""
+    policy = collect.DapgPolicy.load(task)
+    batch = envs.EnvBatch(task, [0.0] * len(seeds))
+    obs, returns = batch.reset(seeds), np.zeros(len(seeds))
+    for _ in range(max_steps or envs.get_spec(task).max_steps):
+        obs, reward, _, _ = batch.step(np.clip(policy.mean(obs), -1.0, 1.0))
+        returns += reward
+        if batch.done.all():
+            break
+    batch.close()
+    return returns, batch.success.copy()
 
 
 def mean_se(x: np.ndarray) -> tuple[float, float]:
@@ -259,6 +280,8 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
         row[label] = mean_se(s[:, m])
         row[f"{label} seed means"] = s[:, m].mean(1).tolist()
     row["I-TAP - H = 0"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m])
+    if "expert" in ev["scores"]:
+        row["I-TAP - expert"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["expert"][:, m])
     if cell.env in envs.ADROIT:
         row["success"] = {k: float(np.mean(v)) for k, v in ev["success"].items()}
     row["dataset"], row["paper"] = dataset, paper
@@ -267,20 +290,22 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
 
 def markdown(rows: list[dict], adroit: bool) -> str:
     pm = lambda v: f"{v[0]:.1f} ± {v[1]:.1f}"
-    cols = ["I-TAP", "H = 0"] + (["one sample"] if adroit else [])
+    cols = ["I-TAP", "H = 0"] + (["one sample", "expert"] if adroit else [])
+    diffs = ["I-TAP - H = 0"] + (["I-TAP - expert"] if adroit else [])
     head = [
         "task" if adroit else "dataset",
         "data" if adroit else "regime",
         *cols,
-        "I-TAP − H = 0 (paired)",
-    ] + (["success (I-TAP / H = 0)"] if adroit else [])
+        *[f"{d.replace(' - ', ' − ')} (paired)" for d in diffs],
+    ] + (["success (I-TAP / H = 0 / expert)"] if adroit else [])
     head += ["dataset", "paper I-TAP"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for r in rows:
         cells_ = [r["env"] if adroit else r["data"], r["data"] if adroit else str(r["regime"])]
-        cells_ += [pm(r[c]) for c in cols] + [pm(r["I-TAP - H = 0"])]
+        cells_ += [pm(r[c]) for c in cols] + ["+" * (r[d][0] >= 0) + pm(r[d]) for d in diffs]
         if adroit:
-            cells_.append(f"{r['success']['I-TAP']:.2f} / {r['success']['H = 0']:.2f}")
+            solved = (r["success"][c] for c in ("I-TAP", "H = 0", "expert"))
+            cells_.append(" / ".join(f"{v:.2f}" for v in solved))
         cells_ += ["—" if np.isnan(r["dataset"]) else f"{r['dataset']:.1f}", r["paper"] or "—"]
         lines.append("| " + " | ".join(cells_) + " |")
     if rows and rows[0]["seeds"] > 1:
@@ -290,7 +315,9 @@ def markdown(rows: list[dict], adroit: bool) -> str:
     n = {r["episodes"] for r in rows}
     lines.append(f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
                  f"({rows[0]['seeds'] if rows else 0} training seed(s)); the paper's numbers "
-                 "are its own, for reference (a mean row averages its rows above)")  # fmt: skip
+                 "are its own, for reference (a mean row averages its rows above)"
+                 + ("; expert: the DAPG policy's mean action on the same episodes, full "
+                    "observations" if adroit else ""))  # fmt: skip
     return "\n".join(lines)
 
 
@@ -308,6 +335,8 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     ax.scatter(x, [r["dataset"] for r in rows], marker="_", s=400, c="k", label="dataset", zorder=3)
     paper = [float(r["paper"].split(" ")[0]) if r["paper"] else np.nan for r in rows]
     ax.scatter(x, paper, marker="x", c="r", label="paper I-TAP", zorder=3)
+    if rows and "expert" in rows[0]:
+        ax.scatter(x, [r["expert"][0] for r in rows], marker="*", c="g", label="expert", zorder=3)
     adroit = rows and rows[0]["env"] in envs.ADROIT
     names = [f"{r['env']}\n{r['data']}" if adroit else f"{r['data']}\n{r['regime']}" for r in rows]
     ax.set_xticks(x, names, fontsize=7)

@@ -117,8 +117,21 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     (row,) = t.main(t.TablesConfig("adroit", **kw))["rows"]
     (run,) = tmp_path.glob("door__expert-pomdp__0__*")
     assert config.load_config(run).pomdp
-    assert set(row) >= {"I-TAP", "H = 0", "one sample", "success"}
+    assert set(row) >= {"I-TAP", "H = 0", "one sample", "expert", "success"}
     assert all(0.0 <= v <= 1.0 for v in row["success"].values())
+    # the expert column: the DAPG mean action, full observations, on the evaluation's episodes
+    res = json.loads((run / "eval/tables/results.json").read_text())
+    pi, returns = collect.DapgPolicy.load("door"), []
+    for seed in res["episodes_key"]["seeds"]:
+        env = envs.make_env("door", 0.0)
+        obs, total = env.reset(seed=seed)[0], 0.0
+        for _ in range(8):
+            obs, r, *_ = env.step(np.clip(pi.mean(obs[None])[0], -1, 1))
+            total += r
+        returns.append(total)
+    assert row["expert"][0] == pytest.approx(envs.normalized_score("door", returns).mean())
+    gap = row["I-TAP"][0] - row["expert"][0]
+    assert row["I-TAP - expert"][0] == pytest.approx(gap)
     assert row["dataset"] == pytest.approx(report["expert"]["regimes"]["0.0"]["score_mean"])
     assert row["paper"] == "95.05 ± 3.12"
     again = t.main(t.TablesConfig("adroit", **kw, train=False))["rows"]  # reused, not retrained
