@@ -5,6 +5,7 @@ import pytest
 
 import collect
 import data
+import envs
 
 
 def test_collect_end_to_end_tiny(tmp_path):
@@ -57,3 +58,22 @@ def test_missing_policies_is_a_clear_error(tmp_path):
     cfg.dataset = "expert"
     with pytest.raises(ValueError, match="unknown dataset 'expert'"):
         collect.build_datasets(cfg)
+
+
+@pytest.mark.parametrize(
+    "env, medium, expert",
+    [("hopper", "snapshot_0090000", "snapshot_0110000"),
+     ("walker2d", "snapshot_0140000", "snapshot_0300000")],
+)  # fmt: skip
+def test_the_committed_policies_build_every_dataset(env, medium, expert, tmp_path, capsys):
+    """A fresh clone makes its data from policies/{env}/ alone (no --retrain, no download)."""
+    cfg = collect.CollectConfig(env=env, dataset="all", size=3 * 40, num_envs=2,
+                                data_dir=str(tmp_path))  # fmt: skip
+    report = collect.build_datasets(cfg)
+    out = capsys.readouterr().out
+    assert f"medium = {medium}" in out and f"expert = {expert}" in out
+    regimes = envs.get_spec(env).train_regimes
+    for name in collect.DATASETS:
+        eps = data.load_dataset(name, env, cfg.data_dir, cfg.size)
+        assert sorted({e.regime for e in eps}) == sorted(regimes)
+        assert set(report[name]["regimes"]) == {str(float(r)) for r in regimes}
