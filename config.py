@@ -139,6 +139,9 @@ TRAIN_PRESETS = {
 
 ADROIT_DEPTH = {"expert": 3, "cloned": 2, "human": 2}
 """Residual depth D per Adroit dataset (Sec. 4: D = 2 for cloned, D = 3 for expert data)."""
+ADROIT_EPISODES = 50
+"""Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
+not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
 
 
 def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainConfig:
@@ -169,6 +172,7 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         # stack, so that completions differ and kappa keeps several root children
         cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
         cfg.rqvae = dataclasses.replace(cfg.rqvae, depth=ADROIT_DEPTH.get(dataset, 3))
+        cfg.eval = dataclasses.replace(cfg.eval, episodes=ADROIT_EPISODES)
     return sync(cfg)
 
 

@@ -197,7 +197,7 @@ def get_runs(cfg: TablesConfig, cell: Cell) -> list[Path] | list[str]:
 
 def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
     """Paired evaluation of every seed's run -> per label: scores, success ``(seeds, slots)``."""
-    n = cfg.episodes or (50 if cell.env in envs.ADROIT else 10)
+    n = cfg.episodes or (config.ADROIT_EPISODES if cell.env in envs.ADROIT else 10)
     settings = config.EvalSettings(regimes=tuple(str(r) for r in cell.regimes), episodes=n,
                                    seed=cfg.eval_seed, max_steps=cfg.max_steps)  # fmt: skip
     scores, success, slots, seeds = {}, {}, None, None

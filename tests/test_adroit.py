@@ -84,6 +84,7 @@ def test_adroit_presets_plan_over_distinct_completions(preset, dataset):
     cfg = config.preset_config(preset, "door", dataset)
     assert cfg.rqvae.depth == config.ADROIT_DEPTH[dataset] == cfg.prior.depth
     assert cfg.planner.n_completions == 4 and cfg.planner.keep_frac == 0.1
+    assert cfg.eval.episodes == config.ADROIT_EPISODES == 50  # one regime: 50, not MuJoCo's 5
     # J = 4 completions of distinct depth-1 codes: 64 root candidates, kappa keeps 7 of them
     assert collect_keep(cfg) == 7
     with pytest.raises(ValueError, match="all the same stack"):
