@@ -212,19 +212,24 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
             r = res["settings"][label]
             scores.setdefault(column, []).append(envs.normalized_score(cell.env, r["returns"]))
             success.setdefault(column, []).append(r.get("success_rate", float("nan")))
-    if cell.env in envs.ADROIT:  # the same episodes for every seed's run: one rollout
-        returns, solved = expert_reference(cell.env, seeds, cfg.max_steps)
-        scores["expert"] = np.tile(envs.normalized_score(cell.env, returns), (len(runs), 1))
-        success["expert"] = [float(solved.mean())] * len(runs)
+    # the same episodes for every seed's run: one rollout; for a POMDP cell also the expert
+    # given the masked observations (what the mask costs a policy without memory)
+    refs = [("expert", False)] * (cell.env in envs.ADROIT)
+    refs += [("expert, masked", True)] * cell.name.endswith("-pomdp")
+    for column, masked in refs:
+        returns, solved = expert_reference(cell.env, seeds, cfg.max_steps, masked)
+        scores[column] = np.tile(envs.normalized_score(cell.env, returns), (len(runs), 1))
+        success[column] = [float(solved.mean())] * len(runs)
     return {"slots": slots, "scores": {k: np.array(v) for k, v in scores.items()},
             "success": success}  # fmt: skip
 
 
-def expert_reference(task: str, seeds, max_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and success ``(N,)`` of the DAPG expert's mean action on the episodes ``seeds``
-    (env reset seeds, as in ``evaluate``), with full observations even for a POMDP cell."""
+def expert_reference(task: str, seeds, max_steps: int = 0, masked: bool = False):
+    """-> returns, success ``(N,)`` of the DAPG expert's mean action on the episodes ``seeds``
+    (env reset seeds, as in ``evaluate``); it sees full observations unless ``masked`` (the
+    POMDP mask)."""
     policy = collect.DapgPolicy.load(task)
-    batch = envs.EnvBatch(task, [0.0] * len(seeds))
+    batch = envs.EnvBatch(task, [0.0] * len(seeds), pomdp=masked)
     obs, returns = batch.reset(seeds), np.zeros(len(seeds))
     for _ in range(max_steps or envs.get_spec(task).max_steps):
         obs, reward, _, _ = batch.step(np.clip(policy.mean(obs), -1.0, 1.0))
@@ -290,7 +295,7 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
 
 def markdown(rows: list[dict], adroit: bool) -> str:
     pm = lambda v: f"{v[0]:.1f} ± {v[1]:.1f}"
-    cols = ["I-TAP", "H = 0"] + (["one sample", "expert"] if adroit else [])
+    cols = ["I-TAP", "H = 0"] + (["one sample", "expert", "expert, masked"] if adroit else [])
     diffs = ["I-TAP - H = 0"] + (["I-TAP - expert"] if adroit else [])
     head = [
         "task" if adroit else "dataset",
@@ -302,7 +307,8 @@ def markdown(rows: list[dict], adroit: bool) -> str:
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for r in rows:
         cells_ = [r["env"] if adroit else r["data"], r["data"] if adroit else str(r["regime"])]
-        cells_ += [pm(r[c]) for c in cols] + ["+" * (r[d][0] >= 0) + pm(r[d]) for d in diffs]
+        cells_ += [pm(r[c]) if c in r else "—" for c in cols]
+        cells_ += ["+" * (r[d][0] >= 0) + pm(r[d]) for d in diffs]
         if adroit:
             solved = (r["success"][c] for c in ("I-TAP", "H = 0", "expert"))
             cells_.append(" / ".join(f"{v:.2f}" for v in solved))
@@ -313,11 +319,13 @@ def markdown(rows: list[dict], adroit: bool) -> str:
             f"{r['data']} {r['regime']}: " + " / ".join(f"{x:.1f}" for x in r["I-TAP seed means"])
             for r in rows))  # fmt: skip
     n = {r["episodes"] for r in rows}
-    lines.append(f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
-                 f"({rows[0]['seeds'] if rows else 0} training seed(s)); the paper's numbers "
-                 "are its own, for reference (a mean row averages its rows above)"
-                 + ("; expert: the DAPG policy's mean action on the same episodes, full "
-                    "observations" if adroit else ""))  # fmt: skip
+    note = (f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
+            f"({rows[0]['seeds'] if rows else 0} training seed(s)); the paper's numbers are "
+            "its own, for reference (a mean row averages its rows above)")  # fmt: skip
+    if adroit:
+        note += ("; expert: the DAPG policy's mean action on the same episodes, full "
+                 "observations (masked: given the POMDP's observations)")  # fmt: skip
+    lines.append(note)
     return "\n".join(lines)
 
 

@@ -133,6 +133,8 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     assert row["expert"][0] == pytest.approx(envs.normalized_score("door", returns).mean())
     gap = row["I-TAP"][0] - row["expert"][0]
     assert row["I-TAP - expert"][0] == pytest.approx(gap)
+    # a POMDP cell also has the expert given the masked observations: other actions
+    assert row["expert, masked"][0] != pytest.approx(row["expert"][0])
     assert row["dataset"] == pytest.approx(report["expert"]["regimes"]["0.0"]["score_mean"])
     assert row["paper"] == "95.05 ± 3.12"
     again = t.main(t.TablesConfig("adroit", **kw, train=False))["rows"]  # reused, not retrained
