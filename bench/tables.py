@@ -19,7 +19,8 @@ a missing one is trained (``--no-train``: the table of the runs on disk, with th
 the missing ones), and ``evaluate`` reuses any identical evaluation of the run, so an
 interrupted table restarts where it stopped.
 
-Writes ``<out>/{table}-{env}.md``, ``.json`` and ``.png``: per row the mean normalized score
+Writes ``<out>/{table}-{env}.md``, ``.json`` and ``.png`` (``table_name``: another selection
+of datasets, tasks, seeds or episodes gets its own name): per row the mean normalized score
 +- its standard error over all episodes (pooled over seeds; with several seeds also the
 spread of the seed means), the paired difference I-TAP - H = 0 +- SE, the dataset's own score
 (its ``stats.json``) and the paper's I-TAP number, for reference only.
@@ -356,6 +357,19 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def table_name(cfg: TablesConfig) -> str:
+    """``noise-hopper``, ``adroit``, ...; a selection other than the default is named too
+    (``noise-hopper-medium-3seeds``), so that it never overwrites the full table."""
+    if cfg.table == "adroit":
+        parts = [*cfg.tasks] * (tuple(cfg.tasks) != ("pen", "door"))
+        parts += [*cfg.settings] * (tuple(cfg.settings) != ADROIT_SETTINGS)
+    else:
+        parts = [cfg.env, *cfg.datasets * (tuple(cfg.datasets) != collect.DATASETS)]
+    parts += [f"{cfg.seeds}seeds"] * (cfg.seeds > 1)
+    parts += [f"evalseed{cfg.eval_seed}"] * (cfg.eval_seed != 0)
+    return "-".join([cfg.table, *parts])
+
+
 def main(cfg: TablesConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -371,7 +385,7 @@ def main(cfg: TablesConfig) -> dict:
     if todo and not rows:
         raise ValueError("no run of this table is on disk; train them (drop --no-train) or "
                          "run:\n  " + "\n  ".join(todo))  # fmt: skip
-    name = cfg.table if cfg.table == "adroit" else f"{cfg.table}-{cfg.env}"
+    name = table_name(cfg)
     out = Path(cfg.out or Path(cfg.run_dir) / "tables")
     out.mkdir(parents=True, exist_ok=True)
     md = markdown(rows, cfg.table == "adroit")

@@ -63,7 +63,7 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
     part = t.main(t.TablesConfig("noise", **{**cfg, "datasets": ("medium", "medium-replay")},
                                  train=False))  # fmt: skip
     assert {r["data"] for r in part["rows"]} == {"medium"} and len(part["missing"]) == 1
-    assert "not run yet" in (runs / "tables/noise-hopper.md").read_text()
+    assert "not run yet" in (runs / "tables/noise-hopper-medium-medium-replay.md").read_text()
     noise = t.main(t.TablesConfig("noise", **cfg))
     assert f"reusing {tiny_run}" in capsys.readouterr().out  # same model config, other exp name
     assert sorted(runs.glob("*/prior.pt")) == [tiny_run / "prior.pt"]  # nothing retrained
@@ -84,6 +84,17 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
             assert row["episodes"] == m.sum()
         want = np.mean([float(paper[r].split()[0]) for r in regimes])
         assert [r["paper"] for r in table["rows"]] == [*(paper[r] for r in regimes), f"{want:.2f}"]
-    md = (runs / "tables/noise-hopper.md").read_text()
+    md = (runs / "tables/noise-hopper-medium.md").read_text()
     assert md.count("\n| medium |") == 4 and "81.94 ± 2.14" in md
-    assert (runs / "tables/noise-hopper.png").is_file()
+    assert (runs / "tables/noise-hopper-medium.png").is_file()
+    assert (runs / "tables/extrapolation-hopper-medium.md").is_file()  # its own file
+    names = [
+        t.table_name(t.TablesConfig(table, **kw))
+        for table, kw in [
+            ("noise", {}),
+            ("noise", {"datasets": ("medium",), "seeds": 3}),
+            ("adroit", {}),
+            ("adroit", {"tasks": ("pen",), "settings": ("cloned",)}),
+        ]
+    ]
+    assert names == ["noise-hopper", "noise-hopper-medium-3seeds", "adroit", "adroit-pen-cloned"]
