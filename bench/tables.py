@@ -163,17 +163,21 @@ def model_key(tc: config.TrainConfig) -> dict:
     return json.loads(json.dumps({k: d[k] for k in train.MODEL_FIELDS}))
 
 
-def find_run(want: config.TrainConfig, run_dir: str) -> Path | None:
-    """The newest finished run in ``run_dir`` with ``want``'s model config, if any."""
+def find_run(want: config.TrainConfig, run_dir: str, finished: bool = True) -> Path | None:
+    """The newest finished run in ``run_dir`` with ``want``'s model config, if any; with
+    ``finished=False`` the newest one that was stopped before the end (to resume)."""
     key = model_key(want)
-    found = sorted(Path(run_dir).glob("*/prior.pt"), key=lambda p: p.stat().st_mtime)
+    found = sorted(Path(run_dir).glob("*/config.json"), key=lambda p: p.stat().st_mtime)
     for p in reversed(found):
         try:  # the config first: only a matching run's checkpoint is opened
-            if model_key(config.load_config(p.parent)) == key:
-                config.load_stage(p, finished=True)
+            if model_key(config.load_config(p.parent)) != key:
+                continue
+            config.load_stage(p.parent / "prior.pt", finished=True)
+            if finished:
                 return p.parent
         except (ValueError, FileNotFoundError):
-            continue
+            if not finished and (p.parent / "rqvae.pt").is_file():
+                return p.parent
     return None
 
 
@@ -183,13 +187,17 @@ def get_runs(cfg: TablesConfig, cell: Cell) -> list[Path] | list[str]:
     runs, todo = [], []
     for seed in range(cfg.seed, cfg.seed + cfg.seeds):
         args = cell.train_args(cfg, seed)
-        run = find_run(train.parse(args), cfg.run_dir)
+        want = train.parse(args)
+        run = find_run(want, cfg.run_dir)
+        partial = find_run(want, cfg.run_dir, finished=False) if run is None else None
+        argv = ["--resume", str(partial)] if partial else args
         if run is None and not cfg.train:
-            todo.append("python train.py " + " ".join(args))
+            todo.append("python train.py " + " ".join(argv))
             continue
-        if run is None:
-            print(f"training: python train.py {' '.join(args)}", flush=True)
-            run = train.main(train.parse([*args, "--skip-eval"]))[0]
+        if run is None:  # an interrupted run is finished, not started anew
+            doing = "resuming" if partial else "training"
+            print(f"{doing}: python train.py {' '.join(argv)}", flush=True)
+            run = train.main(train.parse([*argv, "--skip-eval"]))[0]
         else:
             print(f"reusing {run} for {cell.env} {cell.name} seed {seed}")
         runs.append(run)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import collect
+import config
 import data
 import envs
 import train
@@ -98,3 +99,19 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
         ]
     ]
     assert names == ["noise-hopper", "noise-hopper-medium-3seeds", "adroit", "adroit-pen-cloned"]
+
+
+def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp_path, capsys):
+    t = bench("tables")
+    kw = dict(env="hopper", datasets=("medium",), preset="tiny", episodes=1, max_steps=4,
+              run_dir=str(tmp_path), data_dir=str(tiny_run.parent.parent / "data"))  # fmt: skip
+    cfg = t.TablesConfig("noise", **kw)
+    args = t.cells(cfg)[0].train_args(cfg, 0)
+    train.main(train.parse([*args, "--stop-after", "10", "--skip-eval"]))  # killed in stage 1
+    (run,) = tmp_path.glob("hopper__medium__0__*")
+    with pytest.raises(ValueError, match=f"python train.py --resume {run}"):
+        t.main(t.TablesConfig("noise", **kw, train=False))
+    t.main(cfg)
+    assert f"resuming: python train.py --resume {run}" in capsys.readouterr().out
+    assert list(tmp_path.glob("hopper__*")) == [run]  # the same run, finished
+    config.load_stage(run / "prior.pt", finished=True)
