@@ -373,7 +373,7 @@ def table_name(cfg: TablesConfig) -> str:
         parts += [*cfg.settings] * (tuple(cfg.settings) != ADROIT_SETTINGS)
     else:
         parts = [cfg.env, *cfg.datasets * (tuple(cfg.datasets) != collect.DATASETS)]
-    parts += [f"{cfg.seeds}seeds"] * (cfg.seeds > 1)
+    parts += [f"seed{cfg.seed}"] * (cfg.seed != 0) + [f"{cfg.seeds}seeds"] * (cfg.seeds > 1)
     parts += [f"evalseed{cfg.eval_seed}"] * (cfg.eval_seed != 0)
     return "-".join([cfg.table, *parts])
 

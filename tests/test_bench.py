@@ -94,11 +94,13 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
         for table, kw in [
             ("noise", {}),
             ("noise", {"datasets": ("medium",), "seeds": 3}),
+            ("noise", {"seed": 1}),
             ("adroit", {}),
             ("adroit", {"tasks": ("pen",), "settings": ("cloned",)}),
         ]
     ]
-    assert names == ["noise-hopper", "noise-hopper-medium-3seeds", "adroit", "adroit-pen-cloned"]
+    assert names == ["noise-hopper", "noise-hopper-medium-3seeds", "noise-hopper-seed1", "adroit",
+                     "adroit-pen-cloned"]  # fmt: skip
 
 
 def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp_path, capsys):
