@@ -163,22 +163,24 @@ def model_key(tc: config.TrainConfig) -> dict:
     return json.loads(json.dumps({k: d[k] for k in train.MODEL_FIELDS}))
 
 
-def find_run(want: config.TrainConfig, run_dir: str, finished: bool = True) -> Path | None:
-    """The newest finished run in ``run_dir`` with ``want``'s model config, if any; with
-    ``finished=False`` the newest one that was stopped before the end (to resume)."""
-    key = model_key(want)
+def find_runs(want: config.TrainConfig, run_dir: str) -> tuple[Path | None, Path | None]:
+    """-> the newest finished run in ``run_dir`` with ``want``'s model config, and the newest
+    one stopped before the end (a stage-1 checkpoint, no finished prior), either ``None``."""
+    key, partial = model_key(want), None
     found = sorted(Path(run_dir).glob("*/config.json"), key=lambda p: p.stat().st_mtime)
-    for p in reversed(found):
+    for run in reversed([p.parent for p in found]):
         try:  # the config first: only a matching run's checkpoint is opened
-            if model_key(config.load_config(p.parent)) != key:
+            if model_key(config.load_config(run)) != key:
                 continue
-            config.load_stage(p.parent / "prior.pt", finished=True)
-            if finished:
-                return p.parent
         except (ValueError, FileNotFoundError):
-            if not finished and (p.parent / "rqvae.pt").is_file():
-                return p.parent
-    return None
+            continue
+        try:
+            config.load_stage(run / "prior.pt", finished=True)
+            return run, partial
+        except (ValueError, FileNotFoundError):
+            if partial is None and (run / "rqvae.pt").is_file():
+                partial = run
+    return None, partial
 
 
 def get_runs(cfg: TablesConfig, cell: Cell) -> list[Path] | list[str]:
@@ -188,8 +190,7 @@ def get_runs(cfg: TablesConfig, cell: Cell) -> list[Path] | list[str]:
     for seed in range(cfg.seed, cfg.seed + cfg.seeds):
         args = cell.train_args(cfg, seed)
         want = train.parse(args)
-        run = find_run(want, cfg.run_dir)
-        partial = find_run(want, cfg.run_dir, finished=False) if run is None else None
+        run, partial = find_runs(want, cfg.run_dir)
         argv = ["--resume", str(partial)] if partial else args
         if run is None and not cfg.train:
             todo.append("python train.py " + " ".join(argv))
@@ -223,8 +224,9 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
             success.setdefault(column, []).append(r.get("success_rate", float("nan")))
     # the same episodes for every seed's run: one rollout; for a POMDP cell also the expert
     # given the masked observations (what the mask costs a policy without memory)
-    refs = [("expert", False)] * (cell.env in envs.ADROIT)
-    refs += [("expert, masked", True)] * cell.name.endswith("-pomdp")
+    refs = [("expert", False)] if cell.env in envs.ADROIT else []
+    if cell.name.endswith("-pomdp"):
+        refs.append(("expert, masked", True))
     for column, masked in refs:
         returns, solved = expert_reference(cell.env, seeds, cfg.max_steps, masked)
         scores[column] = np.tile(envs.normalized_score(cell.env, returns), (len(runs), 1))
@@ -368,13 +370,17 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def table_name(cfg: TablesConfig) -> str:
     """``noise-hopper``, ``adroit``, ...; a selection other than the default is named too
     (``noise-hopper-medium-3seeds``), so that it never overwrites the full table."""
-    if cfg.table == "adroit":
-        parts = [*cfg.tasks] * (tuple(cfg.tasks) != ("pen", "door"))
-        parts += [*cfg.settings] * (tuple(cfg.settings) != ADROIT_SETTINGS)
-    else:
-        parts = [cfg.env, *cfg.datasets * (tuple(cfg.datasets) != collect.DATASETS)]
-    parts += [f"seed{cfg.seed}"] * (cfg.seed != 0) + [f"{cfg.seeds}seeds"] * (cfg.seeds > 1)
-    parts += [f"evalseed{cfg.eval_seed}"] * (cfg.eval_seed != 0)
+    default = TablesConfig(cfg.table)
+    parts = [] if cfg.table == "adroit" else [cfg.env]
+    for field in ("tasks", "settings") if cfg.table == "adroit" else ("datasets",):
+        if tuple(getattr(cfg, field)) != getattr(default, field):
+            parts += getattr(cfg, field)
+    if cfg.seed != default.seed:
+        parts.append(f"seed{cfg.seed}")
+    if cfg.seeds > 1:
+        parts.append(f"{cfg.seeds}seeds")
+    if cfg.eval_seed != default.eval_seed:
+        parts.append(f"evalseed{cfg.eval_seed}")
     return "-".join([cfg.table, *parts])
 
 

@@ -111,9 +111,13 @@ def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp
     args = t.cells(cfg)[0].train_args(cfg, 0)
     train.main(train.parse([*args, "--stop-after", "10", "--skip-eval"]))  # killed in stage 1
     (run,) = tmp_path.glob("hopper__medium__0__*")
+    broken = tmp_path / "hopper__broken"  # newer, unreadable config: never resumed
+    broken.mkdir()
+    (broken / "config.json").write_text("{not json")
+    (broken / "rqvae.pt").write_bytes(b"")
     with pytest.raises(ValueError, match=f"python train.py --resume {run}"):
         t.main(t.TablesConfig("noise", **kw, train=False))
     t.main(cfg)
     assert f"resuming: python train.py --resume {run}" in capsys.readouterr().out
-    assert list(tmp_path.glob("hopper__*")) == [run]  # the same run, finished
+    assert sorted(tmp_path.glob("hopper__*")) == sorted([run, broken])  # the same run, finished
     config.load_stage(run / "prior.pt", finished=True)
