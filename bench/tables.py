@@ -21,8 +21,9 @@ interrupted table restarts where it stopped.
 
 Writes ``<out>/{table}-{env}.md``, ``.json`` and ``.png`` (``table_name``: another selection
 of datasets, tasks, seeds or episodes gets its own name): per row the mean normalized score
-+- its standard error over all episodes (pooled over seeds; with several seeds also the
-spread of the seed means), the paired difference I-TAP - H = 0 +- SE, the dataset's own score
++- its standard error over all episodes (pooled over seeds), the paired difference I-TAP - H = 0
++- SE (with several seeds also its per-seed means and their mean +- SE over the training seeds,
+the spread the pooled SE does not see), the dataset's own score
 (its ``stats.json``) and the paper's I-TAP number, for reference only.
 """
 
@@ -295,7 +296,11 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
     for label, s in ev["scores"].items():
         row[label] = mean_se(s[:, m])
         row[f"{label} seed means"] = s[:, m].mean(1).tolist()
-    row["I-TAP - H = 0"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m])
+    diff = ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m]
+    row["I-TAP - H = 0"] = mean_se(diff)
+    # the pooled SE only covers the episodes; over seeds the training seed's spread shows
+    row["I-TAP - H = 0 seed means"] = diff.mean(1).tolist()
+    row["I-TAP - H = 0 across seeds"] = mean_se(diff.mean(1))
     if "expert" in ev["scores"]:
         row["I-TAP - expert"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["expert"][:, m])
     if cell.env in envs.ADROIT:
@@ -308,12 +313,15 @@ def markdown(rows: list[dict], adroit: bool) -> str:
     pm = lambda v: f"{v[0]:.1f} ± {v[1]:.1f}"
     cols = ["I-TAP", "H = 0"] + (["one sample", "expert", "expert, masked"] if adroit else [])
     diffs = ["I-TAP - H = 0"] + (["I-TAP - expert"] if adroit else [])
+    seeds = rows[0]["seeds"] if rows else 1
     head = [
         "task" if adroit else "dataset",
         "data" if adroit else "regime",
         *cols,
         *[f"{d.replace(' - ', ' − ')} (paired)" for d in diffs],
     ] + (["success (I-TAP / H = 0 / expert)"] if adroit else [])
+    if seeds > 1:
+        head.append(f"I-TAP − H = 0, seed means (mean ± SE over {seeds} seeds)")
     head += ["dataset", "paper I-TAP"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for r in rows:
@@ -323,15 +331,19 @@ def markdown(rows: list[dict], adroit: bool) -> str:
         if adroit:
             solved = (r["success"][c] for c in ("I-TAP", "H = 0", "expert"))
             cells_.append(" / ".join(f"{v:.2f}" for v in solved))
+        if seeds > 1:
+            per = " / ".join(f"{x:+.1f}" for x in r["I-TAP - H = 0 seed means"])
+            cells_.append(f"{per} ({r['I-TAP - H = 0 across seeds'][0]:+.1f} ± "
+                          f"{r['I-TAP - H = 0 across seeds'][1]:.1f})")  # fmt: skip
         cells_ += ["—" if np.isnan(r["dataset"]) else f"{r['dataset']:.1f}", r["paper"] or "—"]
         lines.append("| " + " | ".join(cells_) + " |")
-    if rows and rows[0]["seeds"] > 1:
+    if seeds > 1:
         lines.append("\nseed means (I-TAP): " + "; ".join(
             f"{r['data']} {r['regime']}: " + " / ".join(f"{x:.1f}" for x in r["I-TAP seed means"])
             for r in rows))  # fmt: skip
     n = {r["episodes"] for r in rows}
     note = (f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
-            f"({rows[0]['seeds'] if rows else 0} training seed(s)); the paper's numbers are "
+            f"({seeds} training seed(s)); the paper's numbers are "
             "its own, for reference (a mean row averages its rows above)")  # fmt: skip
     if adroit:
         note += ("; expert: the DAPG policy's mean action on the same episodes, full "

@@ -121,3 +121,23 @@ def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp
     assert f"resuming: python train.py --resume {run}" in capsys.readouterr().out
     assert sorted(tmp_path.glob("hopper__*")) == sorted([run, broken])  # the same run, finished
     config.load_stage(run / "prior.pt", finished=True)
+
+
+def test_tables_with_several_seeds_report_the_spread_across_seeds():
+    t = bench("tables")
+    cfg = t.TablesConfig("noise", seeds=3)
+    cell = t.Cell("medium", "hopper", [], [0.0])
+    rng = np.random.default_rng(0)
+    h0 = rng.normal(30, 5, (3, 8))
+    itap = h0 + np.array([[8.0], [0.0], [1.0]]) + rng.normal(0, 1, (3, 8))  # one lucky seed
+    ev = {"scores": {"I-TAP": itap, "H = 0": h0}, "success": {}}
+    row = t.summary_row(cfg, cell, ev, np.ones(8, bool), 0.0, 31.5, "81.94 ± 2.14")
+    per = (itap - h0).mean(1)
+    assert row["I-TAP - H = 0 seed means"] == pytest.approx(per)
+    mean, se = row["I-TAP - H = 0 across seeds"]
+    assert mean == pytest.approx(row["I-TAP - H = 0"][0])  # same episodes per seed
+    assert se == pytest.approx(per.std(ddof=1) / np.sqrt(3))
+    assert se > 2 * row["I-TAP - H = 0"][1]  # the pooled SE misses the seed spread
+    md = t.markdown([row], adroit=False)
+    assert "mean ± SE over 3 seeds" in md
+    assert " / ".join(f"{x:+.1f}" for x in per) + f" ({mean:+.1f} ± {se:.1f})" in md
