@@ -363,6 +363,10 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     for i, label in enumerate(["I-TAP", "H = 0"]):
         ax.bar(x + (i - 0.5) * 0.38, [r[label][0] for r in rows], 0.38,
                yerr=[r[label][1] for r in rows], capsize=3, label=label)  # fmt: skip
+        if rows and rows[0]["seeds"] > 1:  # each training seed's mean on its bar
+            per = np.array([r[f"{label} seed means"] for r in rows])
+            ax.scatter(np.repeat(x + (i - 0.5) * 0.38, per.shape[1]), per.ravel(), s=8, c="k",
+                       alpha=0.6, zorder=3, label="seed means" if i else None)  # fmt: skip
     ax.scatter(x, [r["dataset"] for r in rows], marker="_", s=400, c="k", label="dataset", zorder=3)
     paper = [float(r["paper"].split(" ")[0]) if r["paper"] else np.nan for r in rows]
     ax.scatter(x, paper, marker="x", c="r", label="paper I-TAP", zorder=3)

@@ -123,7 +123,7 @@ def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp
     config.load_stage(run / "prior.pt", finished=True)
 
 
-def test_tables_with_several_seeds_report_the_spread_across_seeds():
+def test_tables_with_several_seeds_report_the_spread_across_seeds(tmp_path):
     t = bench("tables")
     cfg = t.TablesConfig("noise", seeds=3)
     cell = t.Cell("medium", "hopper", [], [0.0])
@@ -141,3 +141,5 @@ def test_tables_with_several_seeds_report_the_spread_across_seeds():
     md = t.markdown([row], adroit=False)
     assert "mean ± SE over 3 seeds" in md
     assert " / ".join(f"{x:+.1f}" for x in per) + f" ({mean:+.1f} ± {se:.1f})" in md
+    t.plot([row, row], tmp_path / "p.png", "3 seeds")  # draws the seed means on the bars
+    assert (tmp_path / "p.png").is_file()
