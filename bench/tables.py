@@ -333,8 +333,8 @@ def markdown(rows: list[dict], adroit: bool) -> str:
             cells_.append(" / ".join(f"{v:.2f}" for v in solved))
         if seeds > 1:
             per = " / ".join(f"{x:+.1f}" for x in r["I-TAP - H = 0 seed means"])
-            cells_.append(f"{per} ({r['I-TAP - H = 0 across seeds'][0]:+.1f} ± "
-                          f"{r['I-TAP - H = 0 across seeds'][1]:.1f})")  # fmt: skip
+            across = r["I-TAP - H = 0 across seeds"]
+            cells_.append(f"{per} ({across[0]:+.1f} ± {across[1]:.1f})")
         cells_ += ["—" if np.isnan(r["dataset"]) else f"{r['dataset']:.1f}", r["paper"] or "—"]
         lines.append("| " + " | ".join(cells_) + " |")
     if seeds > 1:
