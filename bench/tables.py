@@ -296,13 +296,13 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
     for label, s in ev["scores"].items():
         row[label] = mean_se(s[:, m])
         row[f"{label} seed means"] = s[:, m].mean(1).tolist()
-    diff = ev["scores"]["I-TAP"][:, m] - ev["scores"]["H = 0"][:, m]
-    row["I-TAP - H = 0"] = mean_se(diff)
-    # the pooled SE only covers the episodes; over seeds the training seed's spread shows
-    row["I-TAP - H = 0 seed means"] = diff.mean(1).tolist()
-    row["I-TAP - H = 0 across seeds"] = mean_se(diff.mean(1))
-    if "expert" in ev["scores"]:
-        row["I-TAP - expert"] = mean_se(ev["scores"]["I-TAP"][:, m] - ev["scores"]["expert"][:, m])
+    for ref in ("H = 0", "expert"):  # paired differences; expert on Adroit only
+        if ref in ev["scores"]:
+            diff = ev["scores"]["I-TAP"][:, m] - ev["scores"][ref][:, m]
+            row[f"I-TAP - {ref}"] = mean_se(diff)
+            # the pooled SE only covers the episodes; over seeds the training seed's spread shows
+            row[f"I-TAP - {ref} seed means"] = diff.mean(1).tolist()
+            row[f"I-TAP - {ref} across seeds"] = mean_se(diff.mean(1))
     if cell.env in envs.ADROIT:
         row["success"] = {k: float(np.mean(v)) for k, v in ev["success"].items()}
     row["dataset"], row["paper"] = dataset, paper
