@@ -525,9 +525,16 @@ class ChunkSampler:
             torch.from_numpy(self.table.regime[ep].astype(np.float32)),
         )
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Chunk:
-        idx = rng.integers(0, len(self), batch_size)
+    def sample_index(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Random chunk indices ``(B,)`` in ``[0, len(self))``, one per current step."""
+        return rng.integers(0, len(self), batch_size)
+
+    def chunk_of(self, idx: np.ndarray) -> Chunk:
+        """The chunks of indices ``idx`` ``(B,)``."""
         return self.chunk_at(self.ep_of_step[idx], self.t_of_step[idx])
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Chunk:
+        return self.chunk_of(self.sample_index(batch_size, rng))
 
 
 # --------------------------------------------------------------------------- checkpoints

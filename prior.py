@@ -178,20 +178,32 @@ class Prior(nn.Module):
         x = e + self.pos[p0 : p0 + e.shape[1]] + self.obs_emb(obs_n).unsqueeze(1)
         return self.trunk(x, past)
 
-    def head_logits(self, h: torch.Tensor, partial: torch.Tensor, l: int) -> torch.Tensor:
-        """Depth-l logits ``(..., K)`` from h ``(..., w)`` and the partial sum ``(..., w)``."""
-        d = self.depth_emb[l].expand_as(h)
-        return self.head(torch.cat([h, d, partial], -1))
+    def head_parts(self):
+        """The depth head's first layer on ``[h, depth embedding, partial sum]``, split into
+        its three blocks of columns -> (W_h, W_d, W_p) ``(2w, w)`` each. ``W [h; d; p] =
+        W_h h + W_d d + W_p p`` is the same number as the layer on the concatenation, but h's
+        part is computed once for all depths and the partial sum, zero at depth 1, is never
+        multiplied (at D = 1, a third of the matmul)."""
+        return self.head[0].weight.split(self.cfg.width, 1)
+
+    def head_logits(self, h: torch.Tensor, partial: torch.Tensor | None, l: int) -> torch.Tensor:
+        """Depth-l logits ``(..., K)`` from h ``(..., w)`` and the partial sum ``(..., w)``
+        (zero at l = 0)."""
+        W_h, W_d, W_p = self.head_parts()
+        pre = F.linear(h, W_h) + F.linear(self.depth_emb[l], W_d, self.head[0].bias)
+        if l > 0:
+            pre = pre + F.linear(partial, W_p)
+        return self.head[2](self.head[1](pre))
 
     def forward(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks."""
         h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs)  # (B, T, w)
-        e = self.code_emb(codes)  # (B, T, D, w)
-        partial = shallower_sums(e)
-        D = self.cfg.depth
-        hd = h.unsqueeze(2).expand(-1, -1, D, -1)
-        d = self.depth_emb.expand_as(hd)
-        return self.head(torch.cat([hd, d, partial], -1))
+        W_h, W_d, W_p = self.head_parts()
+        pre = F.linear(h, W_h).unsqueeze(2) + F.linear(self.depth_emb, W_d, self.head[0].bias)
+        if self.cfg.depth > 1:  # (B, T, D, 2w); depth 1's partial sum is zero
+            deeper = F.linear(shallower_sums(self.code_emb(codes))[:, :, 1:], W_p)
+            pre = pre + F.pad(deeper, (0, 0, 1, 0))
+        return self.head[2](self.head[1](pre))
 
     # -- the planner's queries: one trunk call for all rows ---------------------------------
 
@@ -231,7 +243,7 @@ class Prior(nn.Module):
         N, n = h.shape[0], n_coarse * n_complete
         if u is None:
             u = torch.rand(N, n, D, generator=generator, device=h.device)
-        logits = self.head_logits(h, torch.zeros_like(h), 0)
+        logits = self.head_logits(h, None, 0)
         k1 = top_k_temp_cat(logits, temps[0], tops[0], u=u[:, ::n_complete, 0])  # (N, M)
         k1 = k1.repeat_interleave(n_complete, 1)  # (N, n)
         logp = F.log_softmax(logits, -1).gather(-1, k1)

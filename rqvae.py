@@ -98,17 +98,17 @@ def residual_quantize(z: torch.Tensor, codebook: torch.Tensor, depth: int):
     residual = z.detach()
     codes, partial, residuals = [], [], []
     total = torch.zeros_like(residual)
+    flat = residual.reshape(-1, residual.shape[-1])
+    sq = codebook.pow(2).sum(-1)  # (K,)
     for _ in range(depth):
-        d2 = (
-            residual.pow(2).sum(-1, keepdim=True)
-            - 2 * residual @ codebook.t()
-            + codebook.pow(2).sum(-1)
-        )  # (..., K)
-        k = d2.argmin(-1)
+        # argmin_k ||r - e_k||^2 = argmin_k (||e_k||^2 - 2 r.e_k): ||r||^2 is the same for
+        # every k, so one fused matmul-add gives the codes
+        k = torch.addmm(sq, flat, codebook.t(), alpha=-2).argmin(-1).view(residual.shape[:-1])
         e = codebook[k]
         residuals.append(residual)
         total = total + e
         residual = residual - e
+        flat = residual.reshape(-1, residual.shape[-1])
         codes.append(k)
         partial.append(total)
     return torch.stack(codes, -1), torch.stack(partial), torch.stack(residuals)
@@ -166,8 +166,8 @@ def ema_update(codebook, cluster_size, embed_sum, residuals, codes, valid, decay
     K = codebook.shape[0]
     flat_r = residuals[:, valid].reshape(-1, codebook.shape[1])
     flat_k = codes[:, valid].reshape(-1)
-    onehot = F.one_hot(flat_k, K).type(flat_r.dtype)  # (N*D, K)
-    counts, sums = onehot.sum(0), onehot.t() @ flat_r
+    counts = torch.bincount(flat_k, minlength=K).to(flat_r.dtype)  # (K,)
+    sums = torch.zeros_like(codebook).index_add_(0, flat_k, flat_r)  # (K, d)
     if distributed():  # one EMA step over the tokens of all ranks: the codebooks stay equal
         dist.all_reduce(counts)
         dist.all_reduce(sums)
@@ -220,6 +220,17 @@ def code_usage(codes: torch.Tensor, valid: torch.Tensor, K: int) -> dict:
 
 
 # --------------------------------------------------------------------------- model
+
+
+@dataclass
+class Pass:
+    """What a training forward leaves for the codebook step and the logs."""
+
+    codes: torch.Tensor  # (B, T, D) long
+    residuals: torch.Tensor  # (D, B, T, d): the inputs each depth quantized
+    real: torch.Tensor  # (B, T) bool: real tokens (valid and not a left pad)
+    x_hat: torch.Tensor  # (B, T, F) reconstruction, normalized, detached
+    logs: dict
 
 
 class Block(nn.Module):
@@ -339,38 +350,14 @@ class RQVAE(nn.Module):
         c, o = self.cfg.context_len, self.cfg.obs_dim
         return tokens[:, c, OBS_START : OBS_START + o]
 
-    def forward(self, tokens, pad, valid, update_codebook: bool = False, generator=None):
-        """A training step's forward: -> (loss, logs, codes ``(B, T, D)``, x_hat)."""
+    def forward(self, tokens, pad, valid):
+        """Sec. 3.1 on a batch of chunks: encode, quantize, decode, loss. Tokens ``(B, T, F)``
+        normalized, pad / valid ``(B, T)`` -> (loss, ``Pass``). The codebook is not touched:
+        the training step calls ``codebook_step`` with the pass afterwards."""
         cfg = self.cfg
-        z = self.encode_z(tokens, pad)
         real = valid & ~pad
-        if update_codebook and not bool(self.initialized):
-            self._init_codebook(z.detach()[real], generator)
+        z = self.encode_z(tokens, pad)
         codes, partial, residuals = residual_quantize(z, self.codebook, cfg.depth)
-        if update_codebook:
-            with torch.no_grad():
-                ema_update(
-                    self.codebook,
-                    self.cluster_size,
-                    self.embed_sum,
-                    residuals,
-                    codes.movedim(-1, 0),
-                    real,
-                    cfg.ema_decay,
-                    cfg.laplace_eps,
-                )
-                # the EMA counts are equal on every rank, so all ranks agree on the dead set
-                any_dead = bool((self.cluster_size < cfg.dead_threshold).any())
-                restarted = restart_dead_codes(
-                    self.codebook,
-                    self.cluster_size,
-                    self.embed_sum,
-                    residuals[:, real].reshape(-1, cfg.code_dim),
-                    cfg.dead_threshold,
-                    generator,
-                )
-                if any_dead:  # rank 0's residuals replace them everywhere
-                    sync_from_rank0(self.codebook, self.cluster_size, self.embed_sum)
         z_q = straight_through(z, partial[-1])
         x_hat, _ = self.decode_z(z_q, pad, self.current_obs(tokens))
         loss, logs = rqvae_loss(
@@ -378,12 +365,47 @@ class RQVAE(nn.Module):
         )
         logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.obs_dim))
         logs.update(code_usage(codes, real, cfg.codebook_size))
-        if update_codebook:
-            logs["restarted"] = restarted
-        return loss, logs, codes, x_hat
+        return loss, Pass(codes, residuals, real, x_hat.detach(), logs)
 
-    def _init_codebook(self, z: torch.Tensor, generator=None) -> None:
-        """Start the codebook on random encoder outputs (k-means++ style seeding is overkill)."""
+    @torch.no_grad()
+    def codebook_step(self, out: Pass, generator=None) -> int:
+        """The codebook's learning step after a training forward ``out``: the EMA update
+        with that batch's residuals and codes, then dead-code restarts (Sec. 2; restarts
+        are our NOTE(deviation) in ``restart_dead_codes``). Under torchrun the EMA sums over
+        ranks and restarts come from rank 0, so every rank keeps the same codebook.
+        -> how many codes were restarted."""
+        cfg = self.cfg
+        ema_update(
+            self.codebook,
+            self.cluster_size,
+            self.embed_sum,
+            out.residuals,
+            out.codes.movedim(-1, 0),
+            out.real,
+            cfg.ema_decay,
+            cfg.laplace_eps,
+        )
+        # the EMA counts are equal on every rank, so all ranks agree on the dead set
+        any_dead = bool((self.cluster_size < cfg.dead_threshold).any())
+        restarted = restart_dead_codes(
+            self.codebook,
+            self.cluster_size,
+            self.embed_sum,
+            out.residuals[:, out.real].reshape(-1, cfg.code_dim),
+            cfg.dead_threshold,
+            generator,
+        )
+        if any_dead:  # rank 0's residuals replace them everywhere
+            sync_from_rank0(self.codebook, self.cluster_size, self.embed_sum)
+        return restarted
+
+    @torch.no_grad()
+    def init_codebook(self, tokens, pad, valid, generator=None) -> None:
+        """Start the codebook on random encoder outputs of the real tokens of a first batch
+        (k-means++ style seeding is overkill); a no-op once initialized."""
+        if bool(self.initialized):
+            return
+        z = self.encode_z(tokens, pad)[valid & ~pad]
         pick = torch.randint(len(z), (self.cfg.codebook_size,), generator=generator)
         self.codebook.copy_(z[pick.to(z.device)] + 0.01 * torch.randn_like(self.codebook))
         self.embed_sum.copy_(self.codebook)
@@ -437,6 +459,16 @@ class RQVAE(nn.Module):
         model = cls(load_config(RQVAEConfig, ckpt["config"], expect, "RQ-VAE"))
         model.load_state_dict(ckpt["model"])
         return model
+
+
+def training_forward(model: RQVAE, tokens, pad, valid, generator=None, net=None):
+    """A stage-1 step before its backward: the codebook's start (first batch only), the
+    Sec. 3.1 forward (through ``net``, the DistributedDataParallel wrapper, when given), then
+    the codebook step on that pass. -> (loss, logs)."""
+    model.init_codebook(tokens, pad, valid, generator)
+    loss, out = (net or model)(tokens, pad, valid)
+    out.logs["restarted"] = model.codebook_step(out, generator)
+    return loss, out.logs
 
 
 def load_config(cfg_cls, saved: dict, expect, what: str):

@@ -138,7 +138,11 @@ def train_stage(
     hash the same (the fingerprints go into the checkpoint)."""
     path = run / f"{name}.pt"
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(param_groups(model, s.weight_decay), lr=s.lr, betas=(0.9, 0.95))
+    # fused: one kernel for the whole update (the same arithmetic, 5x faster than the
+    # per-tensor loop on CPU at the cpu preset)
+    opt = torch.optim.AdamW(
+        param_groups(model, s.weight_decay), lr=s.lr, betas=(0.9, 0.95), fused=True
+    )
     rng, gen = stage_rngs(cfg.seed, name, ranks.rank)
     step = 0
     say = print if ranks.main else (lambda *a, **k: None)
@@ -323,38 +327,61 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     rq = rqvae.RQVAE(cfg.rqvae, norm.mean, norm.std).to(device)
 
     def rq_step(net, rng, gen, B):
-        tokens, pad, valid = to(sampler.sample(B, rng))
-        loss, logs, _, _ = net(tokens, pad, valid, update_codebook=True, generator=gen)
-        return loss, logs
+        return rqvae.training_forward(rq, *to(sampler.sample(B, rng)), gen, net)
 
     def rq_val():
-        _, logs, _, _ = rq(*to(val_chunk))
-        return logs
+        return rq(*to(val_chunk))[1].logs
 
     stage("rqvae", rq, rq_step, rq_val, cfg.stage1)
     rq.eval().requires_grad_(False)
 
-    # stage 2: prior on the frozen RQ-VAE's codes
+    # stage 2: prior on the frozen RQ-VAE's codes, encoded once for every chunk
     c, o = cfg.context_len, cfg.rqvae.obs_dim
     pr = prior.Prior(cfg.prior, norm.mean[2 : 2 + o], norm.std[2 : 2 + o]).to(device)
     mean_o = torch.as_tensor(norm.mean[2 : 2 + o], device=device)
     std_o = torch.as_tensor(norm.std[2 : 2 + o], device=device)
+    val_codes = rq.encode(*to(val_chunk)[:2])
+    table = []  # every chunk's codes, encoded at the first step (not at all if already trained)
 
-    def prior_batch(ch, net=pr):
+    def prior_batch(ch, codes, net=pr):
         tokens, pad, valid = to(ch)
-        codes = rq.encode(tokens, pad)
         obs = tokens[:, c, 2 : 2 + o] * std_o + mean_o  # the current observation, env units
         return prior.prior_nll(net(codes, pad, obs), codes, valid & ~pad)
 
     def pr_step(net, rng, gen, B):
-        out = prior_batch(sampler.sample(B, rng), net)
+        if not table:
+            table.append(encode_all(rq, sampler, device, show=ranks.main))
+        idx = sampler.sample_index(B, rng)
+        out = prior_batch(sampler.chunk_of(idx), table[0][idx].to(device).long(), net)
         return out["nll"], out
 
     extra["rqvae_file"] = str(run / "rqvae.pt")
-    stage("prior", pr, pr_step, lambda: prior_batch(val_chunk), cfg.stage2)
+    stage("prior", pr, pr_step, lambda: prior_batch(val_chunk, val_codes), cfg.stage2)
     if logger:
         logger.tb.close()
     return run
+
+
+@torch.no_grad()
+def encode_all(
+    rq: rqvae.RQVAE, sampler: data.ChunkSampler, device, batch: int = 4096, show: bool = True
+) -> torch.Tensor:
+    """The frozen RQ-VAE's codes of every chunk the sampler can draw -> ``(len(sampler), T,
+    D)`` int16 (int32 for K > 2^15) on the CPU, indexed like ``sampler.chunk_of``.
+
+    Stage 2 looks its targets up here instead of running the encoder on every batch: a
+    chunk's codes depend only on the chunk, and encoding each chunk once costs fewer encoder
+    passes than the steps would whenever they draw more chunks than there are (the ``cpu``
+    preset draws 1.5M on Hopper's 1M)."""
+    n, out = len(sampler), None
+    dtype = torch.int16 if rq.cfg.codebook_size <= 2**15 else torch.int32
+    for i in tqdm(range(0, n, batch), desc="codes", unit="batch", disable=not show):
+        ch = sampler.chunk_of(np.arange(i, min(i + batch, n)))
+        codes = rq.encode(ch.tokens.to(device), ch.pad.to(device)).to("cpu", dtype)
+        if out is None:
+            out = torch.empty((n, *codes.shape[1:]), dtype=dtype)
+        out[i : i + len(codes)] = codes
+    return out
 
 
 MODEL_FIELDS = (

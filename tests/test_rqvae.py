@@ -40,7 +40,7 @@ def test_gradients_reach_the_encoder(sampler):
     torch.manual_seed(0)
     model = rqvae.RQVAE(tiny_cfg())
     ch = sampler.sample(16, np.random.default_rng(0))
-    loss, *_ = model(ch.tokens, ch.pad, ch.valid, update_codebook=True)
+    loss, _ = rqvae.training_forward(model, ch.tokens, ch.pad, ch.valid)
     loss.backward()
     assert model.enc_in.weight.grad.abs().sum() > 0
     assert model.dec_in.weight.grad.abs().sum() > 0
@@ -117,14 +117,14 @@ def train(sampler, depth, steps=150, seed=0):
     rng, g = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
     for _ in range(steps):
         ch = sampler.sample(64, rng)
-        loss, *_ = model(ch.tokens, ch.pad, ch.valid, update_codebook=True, generator=g)
+        loss, _ = rqvae.training_forward(model, ch.tokens, ch.pad, ch.valid, g)
         opt.zero_grad()
         loss.backward()
         opt.step()
     model.eval()
     ch = sampler.sample(1024, np.random.default_rng(99))
     with torch.no_grad():
-        _, logs, _, x_hat = model(ch.tokens, ch.pad, ch.valid)
+        x_hat = model(ch.tokens, ch.pad, ch.valid)[1].x_hat
     m = ch.valid.unsqueeze(-1)
     mse = ((x_hat - ch.tokens) ** 2 * m)[..., 2:].sum() / (m.sum() * (x_hat.shape[-1] - 2))
     return mse.item(), model

@@ -1,0 +1,206 @@
+"""Training throughput of both stages at a preset, on the run's real data (a benchmark, not a test).
+
+    python bench/train_throughput.py [--env hopper] [--preset cpu] [--steps 300] [--threads 1]
+    python bench/train_throughput.py --profile          # + the top operators of each stage
+
+Runs ``train.fit`` itself (the real loop: sampling, forward, backward, clipping, AdamW, the
+periodic logs and validation) for ``--steps`` steps per stage and times each stage, then
+reports per stage: steps/s and chunks/s, the model FLOPs of one step (``torch.utils.
+flop_counter``: matmuls and attention, counted as the difference between a 10-step and a
+5-step run, so that one-time work cancels), the achieved GFLOP/s, and a plain
+2048x128x384 matmul's GFLOP/s on the same threads for scale. One-time work of a stage (the
+stage-2 code table, ``train.encode_all``) is timed apart and the stage's time at the
+preset's full steps is projected as one-time + steps x per-step.
+
+Measure a change before / after back to back on the same machine: check the old commit out
+into a worktree and run this file from there (``--repo``). The script only calls functions
+that older commits have too.
+"""
+
+import contextlib
+import json
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+from torch.utils.flop_counter import FlopCounterMode
+
+
+@dataclass
+class ThroughputConfig:
+    env: str = "hopper"
+    preset: str = "cpu"
+    steps: int = 300
+    """Timed steps per stage (the rate is steady after a few)."""
+    threads: int = 1
+    profile: bool = False
+    """Also profile 20 steps of each stage and print the top operators (self CPU time)."""
+    repo: str = ""
+    """Measure the code of this checkout instead (e.g. a worktree of an older commit)."""
+    out: str = "bench/results/train_throughput.json"
+    data_dir: str = "data"
+
+
+def matmul_gflops(repeats: int = 200) -> float:
+    a, b = torch.randn(2048, 128), torch.randn(128, 384)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * 2048 * 128 * 384 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def run_fit(train, config, cfg, episodes, steps, wrap=None):
+    """``train.fit`` with ``steps`` per stage in a temporary run folder; ``wrap(name)``
+    gives a context manager to run each stage in. -> {stage: seconds}."""
+    seconds, real_stage = {}, train.train_stage
+
+    def timed_stage(name, *a, **k):
+        with wrap(name) if wrap else contextlib.nullcontext():
+            t0 = time.perf_counter()
+            real_stage(name, *a, **k)
+            seconds[name] = time.perf_counter() - t0
+
+    cfg.stage1.steps = cfg.stage2.steps = steps
+    cfg.stage1.warmup = cfg.stage2.warmup = min(cfg.stage1.warmup, steps)
+    train.train_stage = timed_stage
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            cfg.run_dir = d
+            train.fit(cfg, episodes)
+    finally:
+        train.train_stage = real_stage
+    return seconds
+
+
+def main(args: ThroughputConfig):
+    root = Path(args.repo).resolve() if args.repo else Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root))
+    import config
+    import train
+
+    torch.set_num_threads(args.threads)
+    base = config.preset_config(args.preset, args.env)
+    base.data_dir = str(Path(args.data_dir).resolve())
+    episodes = config.load_episodes(base)
+
+    def fresh():
+        cfg = config.preset_config(args.preset, args.env)
+        cfg.data_dir, cfg.ckpt_every = base.data_dir, 10**9
+        return cfg
+
+    # one-time work of stage 2 (absent before the code table existed): timed once here;
+    # the fits below reuse that table, so that their stage times are per-step work only
+    one_time = {"rqvae": 0.0, "prior": 0.0}
+    if hasattr(train, "encode_all"):
+        import data
+        import rqvae
+
+        cfg = config.sync(
+            fresh(), episodes[0].observations.shape[-1], episodes[0].actions.shape[-1]
+        )
+        sampler = data.ChunkSampler(
+            episodes, cfg.macro_len, cfg.context_len, cfg.gamma, absorbing=cfg.absorbing
+        )
+        rq = rqvae.RQVAE(cfg.rqvae, sampler.normalizer.mean, sampler.normalizer.std).eval()
+        t0 = time.perf_counter()
+        table = train.encode_all(rq, sampler, "cpu", show=False)
+        one_time["prior"] = time.perf_counter() - t0
+        train.encode_all = lambda *a, **k: table  # the codes' values do not change the cost
+
+    # FLOPs per step: a 10-step minus a 5-step run, per stage
+    flops = {}
+    for n in (5, 10):
+        counters = {}
+
+        def wrap(name):
+            counters[name] = FlopCounterMode(display=False)
+            return counters[name]
+
+        run_fit(train, config, fresh(), episodes, n, wrap)
+        for name, fc in counters.items():
+            flops[name] = (
+                fc.get_total_flops() - flops.get(name, 0) if n == 10 else fc.get_total_flops()
+            )
+    flops = {k: v / 5 for k, v in flops.items()}
+
+    mm = matmul_gflops()
+    seconds = run_fit(train, config, fresh(), episodes, args.steps)
+    mm = (mm + matmul_gflops()) / 2
+    full = fresh()
+    rows = {}
+    for name, s_cfg in (("rqvae", full.stage1), ("prior", full.stage2)):
+        per_step = (seconds[name] - one_time[name]) / args.steps
+        rows[name] = {
+            "steps_per_s": 1 / per_step,
+            "chunks_per_s": s_cfg.batch_size / per_step,
+            "gflop_per_step": flops[name] / 1e9,
+            "achieved_gflops": flops[name] / 1e9 / per_step,
+            "one_time_s": one_time[name],
+            "projected_stage_min": (one_time[name] + s_cfg.steps * per_step) / 60,
+            "preset_steps": s_cfg.steps,
+        }
+    result = {"repo": str(root), "env": args.env, "preset": args.preset,
+              "threads": args.threads, "steps": args.steps, "matmul_gflops": mm,
+              "stages": rows}  # fmt: skip
+    try:
+        import subprocess
+
+        result["commit"] = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        pass
+    print(
+        f"{root} ({result.get('commit', '?')}), {args.env} {args.preset}, "
+        f"{args.threads} thread(s); plain 2048x128x384 matmul {mm:.0f} GFLOP/s"
+    )
+    print(
+        "| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | one-time (s) | "
+        "stage at preset steps (min) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name, r in rows.items():
+        print(
+            f"| {name} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:.0f} | "
+            f"{r['gflop_per_step']:.2f} | {r['achieved_gflops']:.1f} | {r['one_time_s']:.0f} | "
+            f"{r['projected_stage_min']:.1f} ({r['preset_steps']} steps) |"
+        )
+    if args.profile:
+        result["profile"] = profile(train, config, fresh, episodes)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+
+
+def profile(train, config, fresh, episodes, steps: int = 20, top: int = 12) -> dict:
+    """The top operators by self CPU time over ``steps`` steps of each stage."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    profs = {}
+
+    def wrap(name):
+        profs[name] = torch_profile(activities=[ProfilerActivity.CPU])
+        return profs[name]
+
+    run_fit(train, config, fresh(), episodes, steps, wrap)
+    out = {}
+    for name, p in profs.items():
+        events = sorted(p.key_averages(), key=lambda e: -e.self_cpu_time_total)
+        total = sum(e.self_cpu_time_total for e in events)
+        out[name] = [{"op": e.key, "ms_per_step": e.self_cpu_time_total / 1e3 / steps,
+                      "share": e.self_cpu_time_total / total} for e in events[:top]]  # fmt: skip
+        print(f"\n{name}: top operators, self CPU time per step ({steps} steps, profiled)")
+        print("| operator | ms/step | share |\n|---|---|---|")
+        for r in out[name]:
+            print(f"| `{r['op']}` | {r['ms_per_step']:.1f} | {100 * r['share']:.0f} % |")
+    return out
+
+
+if __name__ == "__main__":
+    main(tyro.cli(ThroughputConfig))

@@ -1,0 +1,157 @@
+"""The fast training steps compute what the plain formulas compute (tiny preset, no dropout).
+
+Each reference below is the textbook form the fast code replaced: the full squared distance
+for the codes, a one-hot matmul for the EMA statistics, the depth head on the concatenation
+``[h, depth, partial]``, per-batch encoding of stage 2's targets and the per-tensor AdamW.
+"""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import data
+import prior
+import rqvae
+import train
+from synthetic import linear_episodes
+
+
+@pytest.fixture(scope="module")
+def sampler():
+    return data.ChunkSampler(linear_episodes(n=30, T=40), L=2, c=3, gamma=0.99)
+
+
+def tiny(depth=2):
+    cfg = rqvae.RQVAEConfig(obs_dim=4, act_dim=2, macro_len=2, context_len=3,
+                            **{**rqvae.RQVAE_PRESETS["tiny"], "depth": depth})  # fmt: skip
+    pcfg = prior.PriorConfig(obs_dim=4, codebook_size=cfg.codebook_size, depth=depth,
+                             context_len=3, **prior.PRIOR_PRESETS["tiny"])  # fmt: skip
+    return cfg, pcfg
+
+
+def plain_quantize(z, codebook, depth):
+    residual, codes, partial, total = z.detach(), [], [], torch.zeros_like(z)
+    for _ in range(depth):
+        d2 = (residual[..., None, :] - codebook).pow(2).sum(-1)  # (..., K)
+        k = d2.argmin(-1)
+        total = total + codebook[k]
+        residual = residual - codebook[k]
+        codes.append(k)
+        partial.append(total)
+    return torch.stack(codes, -1), torch.stack(partial)
+
+
+def plain_ema(codebook, cluster, embed_sum, residuals, codes, valid, decay, eps):
+    K = codebook.shape[0]
+    r = residuals[:, valid].reshape(-1, codebook.shape[1])
+    onehot = F.one_hot(codes[:, valid].reshape(-1), K).float()
+    cluster = cluster * decay + onehot.sum(0) * (1 - decay)
+    embed_sum = embed_sum * decay + (onehot.t() @ r) * (1 - decay)
+    n = cluster.sum()
+    return embed_sum / ((cluster + eps) / (n + K * eps) * n).unsqueeze(1)
+
+
+def plain_head_logits(model, codes, pad, obs):
+    h, _ = model.trunk_states(codes[:, :-1], pad[:, :-1], obs)
+    partial = prior.shallower_sums(model.code_emb(codes))
+    hd = h.unsqueeze(2).expand(-1, -1, model.cfg.depth, -1)
+    return model.head(torch.cat([hd, model.depth_emb.expand_as(hd), partial], -1))
+
+
+@pytest.mark.parametrize("depth", [1, 3])
+def test_stage1_step_matches_the_plain_formulas(sampler, depth):
+    cfg, _ = tiny(depth)
+    torch.manual_seed(0)
+    model = rqvae.RQVAE(cfg, sampler.normalizer.mean, sampler.normalizer.std).train()
+    ch = sampler.sample(64, np.random.default_rng(0))
+    model.init_codebook(ch.tokens, ch.pad, ch.valid, torch.Generator().manual_seed(0))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+
+    # the plain step: full distances, the same encoder / decoder / loss
+    z = model.encode_z(ch.tokens, ch.pad)
+    codes_ref, partial_ref = plain_quantize(z, model.codebook, depth)
+    x_hat = model.decode_z(rqvae.straight_through(z, partial_ref[-1]), ch.pad,
+                           model.current_obs(ch.tokens))[0]  # fmt: skip
+    loss_ref, _ = rqvae.rqvae_loss(x_hat, ch.tokens, ch.valid, z, partial_ref)
+    grads_ref = torch.autograd.grad(loss_ref, list(model.parameters()), allow_unused=True)
+
+    loss, out = model(ch.tokens, ch.pad, ch.valid)
+    grads = torch.autograd.grad(loss, list(model.parameters()), allow_unused=True)
+    assert torch.equal(out.codes, codes_ref)
+    torch.testing.assert_close(loss, loss_ref)
+    for g, g_ref in zip(grads, grads_ref):
+        if g_ref is None:
+            assert g is None
+        else:
+            torch.testing.assert_close(g, g_ref)
+    for k, v in model.state_dict().items():  # the forward leaves the codebook alone
+        assert torch.equal(v, before[k]), k
+
+    # the codebook step = the one-hot EMA (no code is dead here: threshold 0)
+    model.cfg.dead_threshold = 0.0
+    expect = plain_ema(
+        model.codebook,
+        model.cluster_size,
+        model.embed_sum,
+        out.residuals,
+        out.codes.movedim(-1, 0),
+        out.real,
+        cfg.ema_decay,
+        cfg.laplace_eps,
+    )
+    assert model.codebook_step(out) == 0
+    torch.testing.assert_close(model.codebook, expect)
+
+
+@pytest.mark.parametrize("depth", [1, 3])
+def test_depth_head_matches_the_concatenation(sampler, depth):
+    _, pcfg = tiny(depth)
+    torch.manual_seed(0)
+    model = prior.Prior(pcfg)
+    codes = torch.randint(pcfg.codebook_size, (16, 5, depth))
+    pad = torch.zeros(16, 5, dtype=torch.bool)
+    pad[:3, :2] = True
+    obs = torch.randn(16, 4)
+    logits = model(codes, pad, obs)
+    ref = plain_head_logits(model, codes, pad, obs)
+    torch.testing.assert_close(logits, ref)
+    g = torch.autograd.grad(logits.square().sum(), list(model.parameters()))
+    g_ref = torch.autograd.grad(ref.square().sum(), list(model.parameters()))
+    for a, b in zip(g, g_ref):
+        torch.testing.assert_close(a, b)
+    # the planner's per-depth head reads the same numbers
+    h = torch.randn(16, pcfg.width)
+    part = torch.randn(16, pcfg.width)
+    for l in range(depth):
+        p = torch.zeros_like(part) if l == 0 else part
+        expect = model.head(torch.cat([h, model.depth_emb[l].expand_as(h), p], -1))
+        torch.testing.assert_close(model.head_logits(h, None if l == 0 else part, l), expect)
+
+
+def test_stage2_code_table_is_per_batch_encoding(sampler):
+    cfg, _ = tiny(2)
+    torch.manual_seed(0)
+    rq = rqvae.RQVAE(cfg, sampler.normalizer.mean, sampler.normalizer.std).eval()
+    table = train.encode_all(rq, sampler, "cpu", batch=100, show=False)
+    assert table.shape == (len(sampler), cfg.seq_len, 2) and table.dtype == torch.int16
+    idx = sampler.sample_index(64, np.random.default_rng(3))
+    ch = sampler.chunk_of(idx)
+    assert torch.equal(table[idx].long(), rq.encode(ch.tokens, ch.pad))
+
+
+def test_fused_adamw_takes_the_plain_step():
+    torch.manual_seed(0)
+    a = torch.nn.Linear(8, 8)
+    b = torch.nn.Linear(8, 8)
+    b.load_state_dict(a.state_dict())
+    opts = [torch.optim.AdamW(train.param_groups(m, 0.01), lr=1e-2, fused=f)
+            for m, f in ((a, False), (b, True))]  # fmt: skip
+    for _ in range(3):
+        x = torch.randn(4, 8)
+        for m, opt in zip((a, b), opts):
+            opt.zero_grad()
+            m(x).square().sum().backward()
+            opt.step()
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb)
