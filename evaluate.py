@@ -19,6 +19,7 @@ Shapes: ``R`` parallel episodes, ``c`` context, ``D`` depth, ``L`` macro length.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -279,13 +280,19 @@ def evaluate(
            "replan_every": settings.replan_every}  # fmt: skip
     results = {"env": name, "run": str(run_dir), "regimes": regimes, "slots": slots,
                "episodes_key": key, "settings": {}}  # fmt: skip
+    prov = provenance(run_dir)
     for label in labels:
         pcfg = base if label == "default" else apply_overrides(base, label)
-        done = cached_result(run_dir, key, pcfg)
+        done, stale = cached_result(run_dir, key, pcfg, prov)
         if done is not None:
-            print(f"[{label}] reusing the identical evaluation in {done.pop('file')}")
+            print(
+                f"[{label}] reusing the identical evaluation in {done.pop('file')} (same "
+                "episodes, planner settings, checkpoints and agent code)"
+            )
             results["settings"][label] = done
             continue
+        if stale:
+            print(f"[{label}] {stale}; evaluating again")
         t0 = time.time()
         ep = run_episodes(
             run, slots, seeds, pcfg, settings.max_steps, settings.replan_every, desc=label
@@ -294,6 +301,7 @@ def evaluate(
         dt = np.array(ep["decision_seconds"])
         res.update(
             planner=dataclasses.asdict(pcfg),
+            provenance=prov,
             wall_seconds=time.time() - t0,
             returns=ep["returns"].tolist(),
             lengths=ep["lengths"].tolist(),
@@ -411,18 +419,47 @@ def results_dir(run_dir, settings: EvalSettings, sub: str = "") -> Path:
     return out / f"seed{settings.seed}" if settings.seed else out
 
 
-def cached_result(run_dir, key: dict, planner: mcts.PlannerConfig) -> dict | None:
-    """An earlier evaluation of this run with the same episodes and planner, if any: the
-    agent is deterministic given its seeds, so a rerun would give the same numbers."""
+AGENT_MODULES = ("envs", "data", "rqvae", "prior", "mcts", "evaluate", "config")
+"""The modules whose source decides what the agent does in an episode."""
+
+
+def provenance(run_dir) -> dict:
+    """What an evaluation's numbers depend on besides its episodes and planner settings: the
+    SHA-256 of the run's checkpoints and of the source of every module in ``AGENT_MODULES``."""
+    sha = lambda b: hashlib.sha256(b).hexdigest()
+    return {
+        "checkpoints": {f: sha((Path(run_dir) / f).read_bytes()) for f in ("rqvae.pt", "prior.pt")},
+        "code": {m: sha(Path(sys.modules[m].__file__).read_bytes()) for m in AGENT_MODULES},
+    }
+
+
+def provenance_change(old: dict | None, new: dict) -> str:
+    """What differs between two ``provenance`` records, in words ("" when nothing does)."""
+    if not old:
+        return "it predates provenance records"
+    changed = [f for f, h in new["checkpoints"].items() if old["checkpoints"].get(f) != h]
+    changed += [f"{m}.py" for m, h in new["code"].items() if old["code"].get(m) != h]
+    return ", ".join(changed) + " changed since" if changed else ""
+
+
+def cached_result(run_dir, key: dict, planner: mcts.PlannerConfig, prov: dict):
+    """An earlier evaluation of this run with the same episodes, planner, checkpoints and
+    code, if any: the agent is deterministic given its seeds, so a rerun would give the same
+    numbers. -> (its setting's result with its ``file``, or None; why a match on episodes and
+    planner was not reused, or "")."""
     want = json.loads(json.dumps(dataclasses.asdict(planner)))
+    stale = ""
     for f in sorted((Path(run_dir) / "eval").rglob("results.json")):
         old = json.loads(f.read_text())
         if old.get("episodes_key") != json.loads(json.dumps(key)):
             continue
         for res in old["settings"].values():
             if res.get("planner") == want:
-                return {**res, "file": str(f)}
-    return None
+                why = provenance_change(res.get("provenance"), prov)
+                if not why:
+                    return {**res, "file": str(f)}, ""
+                stale = f"{f} is not reused: {why}"
+    return None, stale
 
 
 def paired_differences(name, slots, results, labels) -> dict:

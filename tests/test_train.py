@@ -155,6 +155,39 @@ def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
     assert (a / f"eval/against__{b.name}__tree_depth-2__tree_depth-0/results.md").is_file()
 
 
+def test_an_evaluation_is_redone_when_a_checkpoint_or_the_agent_code_changes(
+    tiny_data, tmp_path, capsys, monkeypatch
+):
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--eval.regimes", "0")))[0]
+    settings = config.load_config(run).eval
+    capsys.readouterr()
+    evaluate.evaluate(run, settings)  # train.main evaluated it already
+    assert "reusing the identical evaluation" in capsys.readouterr().out
+
+    real = evaluate.provenance  # a planner module edited: same checkpoints, other source
+
+    def edited(run_dir):
+        p = real(run_dir)
+        p["code"]["mcts"] = "0" * 64
+        return p
+
+    monkeypatch.setattr(evaluate, "provenance", edited)
+    evaluate.evaluate(run, settings)
+    out = capsys.readouterr().out
+    assert "is not reused: mcts.py changed since" in out and "reusing" not in out
+    monkeypatch.setattr(evaluate, "provenance", real)
+
+    ck = torch.load(run / "prior.pt", weights_only=True)  # retrained into the same folder
+    name = next(k for k in ck["model"]["model"] if k.endswith("weight"))
+    ck["model"]["model"][name] += 1e-3
+    data.atomic_save(ck, run / "prior.pt")
+    evaluate.evaluate(run, settings)
+    out = capsys.readouterr().out
+    assert "is not reused: prior.pt" in out and "reusing" not in out
+    evaluate.evaluate(run, settings)  # and the new evaluation is then the one reused
+    assert "reusing the identical evaluation" in capsys.readouterr().out
+
+
 def test_adroit_pomdp_from_a_d4rl_file(tmp_path):
     """Adroit: a user-supplied D4RL-layout file (here a small synthetic one), --pomdp."""
     torch.manual_seed(0)
