@@ -185,25 +185,29 @@ def make_env(
 
 
 def clone_env(name: str, env: gym.Env) -> gym.Env:
-    """A new MuJoCo env in the exact state of ``env``: MuJoCo's integration state (solver warm
-    start included), the hidden force and its noise generator. Both then step identically under
-    the same actions (simulator ground truth, e.g. ``bench/q_check.py``). The new env's step
-    counter starts at 0."""
+    """A new env in the exact state of ``env``: MuJoCo's integration state (solver warm start
+    included) and, on Stochastic MuJoCo, the hidden force and its noise generator; on Adroit
+    the task's own state (``get_env_state``: the pen's goal orientation, the door's or the
+    target's position). Both then step identically under the same actions (simulator ground
+    truth, e.g. ``bench/q_check.py``, ``bench/oracle_check.py``). The copy is never
+    POMDP-masked, and its step counter starts at 0."""
     if name in ADROIT:
-        raise ValueError(f"clone_env covers the MuJoCo locomotion envs, not Adroit ({name})")
+        new = make_env(name, 0.0, seed=0)
+        new.unwrapped.set_env_state(env.unwrapped.get_env_state())
+    else:
 
-    def force(e):  # the RandomWalkForce layer of a wrapper chain
-        return e if isinstance(e, RandomWalkForce) else force(e.env)
+        def force(e):  # the RandomWalkForce layer of a wrapper chain
+            return e if isinstance(e, RandomWalkForce) else force(e.env)
 
-    src = force(env)
-    new = make_env(name, src.fmax, seed=0)
-    dst = force(new)
-    m, sig = src.unwrapped.model, mujoco.mjtState.mjSTATE_INTEGRATION  # incl. warm start
-    state = np.empty(mujoco.mj_stateSize(m, sig))
-    mujoco.mj_getState(m, src.unwrapped.data, state, sig)
-    mujoco.mj_setState(dst.unwrapped.model, dst.unwrapped.data, state, sig)
-    mujoco.mj_forward(dst.unwrapped.model, dst.unwrapped.data)
-    dst.force, dst._rng = src.force, copy.deepcopy(src._rng)
+        src, new = force(env), make_env(name, force(env).fmax, seed=0)
+        dst = force(new)
+        dst.force, dst._rng = src.force, copy.deepcopy(src._rng)
+    src, dst = env.unwrapped, new.unwrapped
+    sig = mujoco.mjtState.mjSTATE_INTEGRATION  # incl. warm start
+    state = np.empty(mujoco.mj_stateSize(src.model, sig))
+    mujoco.mj_getState(src.model, src.data, state, sig)
+    mujoco.mj_setState(dst.model, dst.data, state, sig)
+    mujoco.mj_forward(dst.model, dst.data)
     return new
 
 

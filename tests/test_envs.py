@@ -151,5 +151,24 @@ def test_clone_env_steps_identically():
         o2, r2, t2, _, _ = twin.step(a)
         np.testing.assert_array_equal(o1, o2)
         assert r1 == r2 and t1 == t2
-    with pytest.raises(ValueError, match="not Adroit"):
-        envs.clone_env("pen", env)
+
+
+@pytest.mark.parametrize("name", ["pen", "door"])
+def test_clone_env_steps_identically_on_adroit(name):
+    env = envs.make_env(name, 0.0, pomdp=True, seed=5)  # the copy is not masked
+    rng = np.random.default_rng(0)
+    act = env.action_space.shape[0]
+    for _ in range(10):
+        env.step(rng.uniform(-1, 1, act))
+    twin = envs.clone_env(name, env)
+    other = envs.make_env(name, 0.0, seed=6)  # another goal or door: what a copy is not
+    for _ in range(15):
+        a = rng.uniform(-1, 1, act)
+        o1, r1, _, _, _ = env.step(a)
+        o2, r2, _, _, _ = twin.step(a)
+        o3, r3, _, _, _ = other.step(a)
+        # to the last bit but for the goal's derived channels (a unit of rounding: the goal
+        # is re-set from its stored quaternion)
+        np.testing.assert_allclose(envs.mask_observations(name, o2[None])[0], o1, rtol=0,
+                                   atol=1e-12)  # fmt: skip
+        assert abs(r1 - r2) < 1e-9 and abs(r1 - r3) > 1e-6
