@@ -38,6 +38,35 @@ def tiny_run(tmp_path_factory):
     return train.main(train.parse(args))[0]
 
 
+def test_oracle_lookahead_is_the_policys_real_future():
+    """The copy of the simulator sees the real future (force noise included): the L actions
+    looked ahead are what the mean policy then does in the real env."""
+    oc = bench("oracle_check")
+    (mean, _), *_ = oc.behaviors("hopper", "medium").values()
+    batch = envs.EnvBatch("hopper", [5.0, 2.5])
+    batch.reset([3, 4])
+    for _ in range(7):
+        batch.step(mean(batch.obs))
+    ahead = oc.lookahead("hopper", batch, np.arange(2), mean, 3)
+    for k in range(3):
+        np.testing.assert_allclose(mean(batch.obs), ahead[:, k], atol=1e-5)  # float32 rows
+        batch.step(ahead[:, k])
+
+
+def test_oracle_check_runs_the_chain(tiny_run):
+    oc = bench("oracle_check")
+    res = oc.main(oc.OracleConfig(str(tiny_run), episodes=1, regimes=("0", "5"), max_steps=12,
+                                  chunks=64))  # fmt: skip
+    chain = ["behavior (noisy)", "behavior (mean)", "codes (oracle)", "H = 0", "I-TAP"]
+    assert list(res["scores"]) == chain
+    for a, b in zip(chain[:-1], chain[1:]):  # the links are paired differences
+        d = res["links"][f"{a} -> {b}"]["mean"]
+        assert d == pytest.approx(res["scores"][b]["mean"] - res["scores"][a]["mean"])
+    assert set(res["reconstruction"]) >= {"action (current)", "G (next)", "obs (next)"}
+    assert all(np.isfinite(v["rmse"]) and v["rel"] > 0 for v in res["reconstruction"].values())
+    assert (tiny_run / "eval/oracle/seed1/oracle.md").is_file()
+
+
 def test_q_check_scores_the_executed_choice(tiny_run, tmp_path):
     q = bench("q_check")
     out = q.main(q.QCheckConfig(str(tiny_run), episodes=3, pause_at=(3, 6), horizon=4,
