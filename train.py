@@ -341,7 +341,9 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     mean_o = torch.as_tensor(norm.mean[2 : 2 + o], device=device)
     std_o = torch.as_tensor(norm.std[2 : 2 + o], device=device)
     val_codes = rq.encode(*to(val_chunk)[:2])
-    table = []  # every chunk's codes, encoded at the first step (not at all if already trained)
+    # every chunk's codes encoded once (at the first step, not at all if already trained)
+    # when the stage draws at least twice as many chunks as there are; else per batch
+    table = [] if cfg.stage2.steps * cfg.stage2.batch_size >= 2 * len(sampler) else None
 
     def prior_batch(ch, codes, net=pr):
         tokens, pad, valid = to(ch)
@@ -349,10 +351,15 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         return prior.prior_nll(net(codes, pad, obs), codes, valid & ~pad)
 
     def pr_step(net, rng, gen, B):
-        if not table:
-            table.append(encode_all(rq, sampler, device, show=ranks.main))
         idx = sampler.sample_index(B, rng)
-        out = prior_batch(sampler.chunk_of(idx), table[0][idx].to(device).long(), net)
+        ch = sampler.chunk_of(idx)
+        if table is None:
+            codes = rq.encode(ch.tokens.to(device), ch.pad.to(device))
+        else:
+            if not table:
+                table.append(encode_all(rq, sampler, device, show=ranks.main))
+            codes = table[0][idx].to(device).long()
+        out = prior_batch(ch, codes, net)
         return out["nll"], out
 
     extra["rqvae_file"] = str(run / "rqvae.pt")
@@ -369,10 +376,10 @@ def encode_all(
     """The frozen RQ-VAE's codes of every chunk the sampler can draw -> ``(len(sampler), T,
     D)`` int16 (int32 for K > 2^15) on the CPU, indexed like ``sampler.chunk_of``.
 
-    Stage 2 looks its targets up here instead of running the encoder on every batch: a
-    chunk's codes depend only on the chunk, and encoding each chunk once costs fewer encoder
-    passes than the steps would whenever they draw more chunks than there are (the ``cpu``
-    preset draws 1.5M on Hopper's 1M)."""
+    A chunk's codes depend only on the chunk, so stage 2 looks its targets up here instead
+    of running the encoder on every batch when its steps draw at least twice as many chunks
+    as there are (e.g. 24k steps of batch 256 on Hopper's 1M; the ``cpu`` preset's 6k steps
+    draw 1.5M, where the table would cost as much as it saves)."""
     n, out = len(sampler), None
     dtype = torch.int16 if rq.cfg.codebook_size <= 2**15 else torch.int32
     for i in tqdm(range(0, n, batch), desc="codes", unit="batch", disable=not show):

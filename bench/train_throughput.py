@@ -8,9 +8,9 @@ periodic logs and validation) for ``--steps`` steps per stage and times each sta
 reports per stage: steps/s and chunks/s, the model FLOPs of one step (``torch.utils.
 flop_counter``: matmuls and attention, counted as the difference between a 10-step and a
 5-step run, so that one-time work cancels), the achieved GFLOP/s, and a plain
-2048x128x384 matmul's GFLOP/s on the same threads for scale. One-time work of a stage (the
-stage-2 code table, ``train.encode_all``) is timed apart and the stage's time at the
-preset's full steps is projected as one-time + steps x per-step.
+2048x128x384 matmul's GFLOP/s on the same threads for scale, and the stage's time at the
+preset's full steps (steps x per-step; a stage-2 code table, ``train.encode_all``, that
+only long runs build, is not counted).
 
 Measure a change before / after back to back on the same machine: check the old commit out
 into a worktree and run this file from there (``--repo``). The script only calls functions
@@ -93,25 +93,6 @@ def main(args: ThroughputConfig):
         cfg.data_dir, cfg.ckpt_every = base.data_dir, 10**9
         return cfg
 
-    # one-time work of stage 2 (absent before the code table existed): timed once here;
-    # the fits below reuse that table, so that their stage times are per-step work only
-    one_time = {"rqvae": 0.0, "prior": 0.0}
-    if hasattr(train, "encode_all"):
-        import data
-        import rqvae
-
-        cfg = config.sync(
-            fresh(), episodes[0].observations.shape[-1], episodes[0].actions.shape[-1]
-        )
-        sampler = data.ChunkSampler(
-            episodes, cfg.macro_len, cfg.context_len, cfg.gamma, absorbing=cfg.absorbing
-        )
-        rq = rqvae.RQVAE(cfg.rqvae, sampler.normalizer.mean, sampler.normalizer.std).eval()
-        t0 = time.perf_counter()
-        table = train.encode_all(rq, sampler, "cpu", show=False)
-        one_time["prior"] = time.perf_counter() - t0
-        train.encode_all = lambda *a, **k: table  # the codes' values do not change the cost
-
     # FLOPs per step: a 10-step minus a 5-step run, per stage
     flops = {}
     for n in (5, 10):
@@ -134,14 +115,13 @@ def main(args: ThroughputConfig):
     full = fresh()
     rows = {}
     for name, s_cfg in (("rqvae", full.stage1), ("prior", full.stage2)):
-        per_step = (seconds[name] - one_time[name]) / args.steps
+        per_step = seconds[name] / args.steps
         rows[name] = {
             "steps_per_s": 1 / per_step,
             "chunks_per_s": s_cfg.batch_size / per_step,
             "gflop_per_step": flops[name] / 1e9,
             "achieved_gflops": flops[name] / 1e9 / per_step,
-            "one_time_s": one_time[name],
-            "projected_stage_min": (one_time[name] + s_cfg.steps * per_step) / 60,
+            "projected_stage_min": s_cfg.steps * per_step / 60,
             "preset_steps": s_cfg.steps,
         }
     result = {"repo": str(root), "env": args.env, "preset": args.preset,
@@ -159,15 +139,12 @@ def main(args: ThroughputConfig):
         f"{root} ({result.get('commit', '?')}), {args.env} {args.preset}, "
         f"{args.threads} thread(s); plain 2048x128x384 matmul {mm:.0f} GFLOP/s"
     )
-    print(
-        "| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | one-time (s) | "
-        "stage at preset steps (min) |"
-    )
-    print("|---|---|---|---|---|---|---|")
+    print("| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | stage at preset steps (min) |")
+    print("|---|---|---|---|---|---|")
     for name, r in rows.items():
         print(
             f"| {name} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:.0f} | "
-            f"{r['gflop_per_step']:.2f} | {r['achieved_gflops']:.1f} | {r['one_time_s']:.0f} | "
+            f"{r['gflop_per_step']:.2f} | {r['achieved_gflops']:.1f} | "
             f"{r['projected_stage_min']:.1f} ({r['preset_steps']} steps) |"
         )
     if args.profile:
