@@ -359,6 +359,16 @@ class Run:
     cfg: TrainConfig
 
 
+def stage_of(ck: dict) -> str:
+    """Which stage a checkpoint holds, from its model config's fields."""
+    fields = set(ck.get("model", {}).get("config", {}))
+    for what, cls in (("an RQ-VAE (stage 1)", rqvae.RQVAEConfig),
+                      ("a prior (stage 2)", prior.PriorConfig)):  # fmt: skip
+        if fields == {f.name for f in dataclasses.fields(cls)}:
+            return what
+    return "an unknown"
+
+
 def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
     run = Path(run_dir)
     for f in ("config.json", "rqvae.pt", "prior.pt"):
@@ -367,6 +377,19 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
     cfg = load_config(run)
     rq_ck = load_stage(run / "rqvae.pt", device, finished=True)
     pr_ck = load_stage(run / "prior.pt", device, finished=True)
+    for f, ck, want in (("rqvae.pt", rq_ck, "an RQ-VAE (stage 1)"),
+                        ("prior.pt", pr_ck, "a prior (stage 2)")):  # fmt: skip
+        if stage_of(ck) != want:
+            raise ValueError(
+                f"{run / f} holds {stage_of(ck)} checkpoint, not {want} one; copy the run's "
+                "own file back or retrain"
+            )
+        made_for = ck.get("train_config", {}).get("env", cfg.env)
+        if made_for != cfg.env:
+            raise ValueError(
+                f"{run / f} was trained on {made_for}, but {run / 'config.json'} says "
+                f"{cfg.env}: the folder mixes the files of two runs"
+            )
     rq = rqvae.RQVAE.from_checkpoint(rq_ck["model"], cfg.rqvae).to(device)
     pr = prior.Prior.from_checkpoint(pr_ck["model"], cfg.prior).to(device)
     norm = data.Normalizer.from_state_dict(rq_ck["normalizer"])

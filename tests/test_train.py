@@ -1,6 +1,7 @@
 """The whole pipeline on a tiny setting, resume, and bad input (clear error, non-zero exit)."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -186,6 +187,21 @@ def test_an_evaluation_is_redone_when_a_checkpoint_or_the_agent_code_changes(
     assert "is not reused: prior.pt" in out and "reusing" not in out
     evaluate.evaluate(run, settings)  # and the new evaluation is then the one reused
     assert "reusing the identical evaluation" in capsys.readouterr().out
+
+
+def test_a_checkpoint_of_the_wrong_stage_or_env_is_one_clear_error(tiny_data, tmp_path):
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
+    shutil.copy(run / "prior.pt", tmp_path / "prior.bak")
+    shutil.copy(run / "rqvae.pt", run / "prior.pt")  # stage 1 where stage 2 should be
+    with pytest.raises(
+        ValueError, match=r"prior.pt holds an RQ-VAE \(stage 1\) checkpoint, not a prior"
+    ):
+        config.load_run(run)
+    ck = torch.load(tmp_path / "prior.bak", weights_only=True)
+    ck["train_config"]["env"] = "walker2d"
+    data.atomic_save(ck, run / "prior.pt")
+    with pytest.raises(ValueError, match="trained on walker2d"):
+        config.load_run(run)
 
 
 def test_adroit_pomdp_from_a_d4rl_file(tmp_path):
