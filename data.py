@@ -34,7 +34,58 @@ from pathlib import Path
 import numpy as np
 import torch
 
-G_IDX, GL_IDX, OBS_START = 0, 1, 2  # token layout: [G, G^(L), o, m]
+G_IDX, GL_IDX, OBS_START = 0, 1, 2  # token layout: [G, G^(L), o, m] (TokenLayout)
+
+
+@dataclass(frozen=True)
+class TokenLayout:
+    """Where the fields of a macro token ``x = [G, G^(L), o, m]`` sit (Sec. 2), the one
+    builder and reader of tokens: training chunks (``TokenTable``), the agent's context
+    (``evaluate.context_tokens``), the decoder's outputs (``RQVAE.fields``) and the benches.
+    Works on numpy arrays and torch tensors alike; leading shapes are free (``...``)."""
+
+    obs_dim: int
+    act_dim: int
+    L: int
+
+    G = G_IDX
+    GL = GL_IDX
+
+    @property
+    def obs(self) -> slice:
+        return slice(OBS_START, OBS_START + self.obs_dim)
+
+    @property
+    def act(self) -> slice:
+        """The macro-action ``m``: L actions, flattened."""
+        return slice(OBS_START + self.obs_dim, self.size)
+
+    @property
+    def size(self) -> int:
+        """F = 2 + obs_dim + L * act_dim."""
+        return OBS_START + self.obs_dim + self.L * self.act_dim
+
+    def build(self, G, GL, obs, act, out=None):
+        """Tokens ``(..., F)`` from G, G^(L) ``(...)``, obs ``(..., obs_dim)`` and the L
+        actions ``(..., L, act_dim)`` or flattened ``(..., L * act_dim)``; numpy float32
+        unless ``out`` (an array or tensor of that shape) is given to fill."""
+        if out is None:
+            out = np.empty((*np.shape(obs)[:-1], self.size), np.float32)
+        out[..., self.G] = G
+        out[..., self.GL] = GL
+        out[..., self.obs] = obs
+        out[..., self.act] = act.reshape(*act.shape[: len(out.shape) - 1], -1)
+        return out
+
+    def fields(self, x) -> dict:
+        """Tokens ``(..., F)`` -> G, GL ``(...)``, obs ``(..., obs_dim)``, actions
+        ``(..., L, act_dim)`` (views)."""
+        return {
+            "G": x[..., self.G],
+            "GL": x[..., self.GL],
+            "obs": x[..., self.obs],
+            "actions": x[..., self.act].reshape(*x.shape[:-1], self.L, self.act_dim),
+        }
 
 
 # --------------------------------------------------------------------------- dataset type
@@ -379,7 +430,7 @@ class TokenTable:
         self.act = np.concatenate([np.concatenate([ep.actions, zeros]) for ep in episodes])
         self.regime = np.array([ep.regime for ep in episodes])
         self.absorbing = np.array([absorbing and bool(ep.terminations[-1]) for ep in episodes])
-        self.feat = 2 + self.obs_dim + L * self.act_dim
+        self.layout = TokenLayout(self.obs_dim, self.act_dim, L)
 
     def tokens(self, ep: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tokens at episode ``ep`` and primitive time ``t`` (same shape S, t may be < 0 or
@@ -391,12 +442,8 @@ class TokenTable:
         T_e = self.lengths[ep]
         tc = np.clip(t, 0, T_e)
         row = self.row0[ep] + tc
-        out = np.empty((*t.shape, self.feat), np.float32)
-        out[..., G_IDX] = self.G[row]
-        out[..., GL_IDX] = self.GL[row]
-        out[..., OBS_START : OBS_START + self.obs_dim] = self.obs[row]
         a_idx = self.act0[ep][..., None] + tc[..., None] + np.arange(self.L)
-        out[..., OBS_START + self.obs_dim :] = self.act[a_idx].reshape(*t.shape, -1)
+        out = self.layout.build(self.G[row], self.GL[row], self.obs[row], self.act[a_idx])
         out[t < 0] = 0.0
         return out, (t >= 0) & ((t < T_e) | self.absorbing[ep])
 

@@ -114,23 +114,15 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     ``norm`` and zero at pads, as ``data.ChunkSampler`` lays out a chunk's context (G = 0: the
     encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start)."""
     obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
-    R, _, o = obs.shape
-    a = act.shape[-1]
-    tokens = np.zeros((R, c, 2 + o + L * a), np.float32)
-    pad = np.ones((R, c), dtype=bool)
-    disc = gamma ** np.arange(L)
-    for j in range(c):
-        s = t - (c - j) * L
-        if s < 0:
-            continue
-        pad[:, j] = False
-        tokens[:, j, 1] = rew[:, s : s + L] @ disc
-        tokens[:, j, 2 : 2 + o] = obs[:, s]
-        tokens[:, j, 2 + o :] = act[:, s : s + L].reshape(R, -1)
-    tokens = norm.normalize(tokens)
+    layout = data.TokenLayout(obs.shape[-1], act.shape[-1], L)
+    starts = t + (np.arange(c) - c) * L  # (c,)
+    steps = np.clip(starts, 0, None)[:, None] + np.arange(L)  # (c, L)
+    GL = rew[:, steps] @ gamma ** np.arange(L)  # (R, c)
+    tokens = norm.normalize(layout.build(0.0, GL, obs[:, steps[:, 0]], act[:, steps]))
+    pad = np.broadcast_to(starts < 0, GL.shape).copy()
     tokens[pad] = 0.0
-    tokens[..., data.G_IDX] = 0.0
-    return tokens, pad
+    tokens[..., layout.G] = 0.0
+    return tokens.astype(np.float32), pad
 
 
 @dataclass
@@ -187,7 +179,7 @@ def run_episodes(
     if render_every:
         for i, f in enumerate(batch.render(range(batch.num))):
             frames[i].append((0, f))
-    gens = [torch.Generator().manual_seed(int(s) * 7919 + 17) for s in seeds]
+    gens = planner_generators(seeds)
     length = np.zeros(batch.num, dtype=int)
     fell = np.zeros(batch.num, dtype=bool)
     times, t = [], 0
@@ -326,11 +318,23 @@ def evaluate(
     return results
 
 
+def episode_seeds(seed: int, n: int) -> list[int]:
+    """The env-reset seeds of the n episodes of episode set ``seed`` (the one home of the
+    formula: two evaluations of a set start their episodes alike, so they pair)."""
+    return [seed * 100_003 + i for i in range(n)]
+
+
+def planner_generators(seeds, stream: int = 17) -> list[torch.Generator]:
+    """One random stream per episode, from its seed: the planner's (``stream`` 17) or another
+    consumer's (e.g. a behavior policy's noise), so that paired episodes draw alike."""
+    return [torch.Generator().manual_seed(int(s) * 7919 + stream) for s in seeds]
+
+
 def episode_slots(name: str, settings: EvalSettings):
     """-> regimes, the regime of every episode slot, its seed (env reset and planner)."""
     regimes = default_regimes(name, settings)
     slots = [r for r in regimes for _ in range(settings.episodes)]
-    seeds = [settings.seed * 100_003 + i for i in range(len(slots))]
+    seeds = episode_seeds(settings.seed, len(slots))
     return regimes, slots, seeds
 
 

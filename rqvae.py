@@ -30,7 +30,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
-from data import GL_IDX, OBS_START, mask_returns
+from data import TokenLayout, mask_returns
 
 # NOTE: the token layout (and its return masking) has one home, data.py; that module
 # imports only numpy/torch at the top, so this model stage stays free of env libraries.
@@ -67,8 +67,12 @@ class RQVAEConfig:
     alpha_ctx: float = 0.1
 
     @property
+    def layout(self) -> TokenLayout:
+        return TokenLayout(self.obs_dim, self.act_dim, self.macro_len)
+
+    @property
     def feat_dim(self) -> int:
-        return 2 + self.obs_dim + self.macro_len * self.act_dim
+        return self.layout.size
 
     @property
     def seq_len(self) -> int:
@@ -143,17 +147,16 @@ def rqvae_loss(x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_
     return total, {"recon": recon.detach(), "commit": commit.detach()}
 
 
-def field_errors(x_hat, x, valid, obs_dim: int) -> dict:
+def field_errors(x_hat, x, valid, layout: TokenLayout) -> dict:
     """Per-field MSE over real tokens (normalized units), for logging."""
     m = valid.unsqueeze(-1).float()
     n = valid.sum().clamp(min=1)
-    err = (x_hat - x).pow(2) * m
-    o = slice(OBS_START, OBS_START + obs_dim)
+    err = layout.fields((x_hat - x).pow(2) * m)
     return {
-        "G": (err[..., 0].sum() / n).item(),
-        "GL": (err[..., GL_IDX].sum() / n).item(),
-        "obs": (err[..., o].mean(-1).sum() / n).item(),
-        "act": (err[..., OBS_START + obs_dim :].mean(-1).sum() / n).item(),
+        "G": (err["G"].sum() / n).item(),
+        "GL": (err["GL"].sum() / n).item(),
+        "obs": (err["obs"].mean(-1).sum() / n).item(),
+        "act": (err["actions"].flatten(-2).mean(-1).sum() / n).item(),
     }
 
 
@@ -347,8 +350,7 @@ class RQVAE(nn.Module):
 
     def current_obs(self, tokens: torch.Tensor) -> torch.Tensor:
         """o_{t_b}: the current token's (position c) observation, normalized ``(B, obs_dim)``."""
-        c, o = self.cfg.context_len, self.cfg.obs_dim
-        return tokens[:, c, OBS_START : OBS_START + o]
+        return tokens[:, self.cfg.context_len, self.cfg.layout.obs]
 
     def forward(self, tokens, pad, valid):
         """Sec. 3.1 on a batch of chunks: encode, quantize, decode, loss. Tokens ``(B, T, F)``
@@ -363,7 +365,7 @@ class RQVAE(nn.Module):
         loss, logs = rqvae_loss(
             x_hat, tokens, valid, z, partial, cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps
         )
-        logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.obs_dim))
+        logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.layout))
         logs.update(code_usage(codes, real, cfg.codebook_size))
         return loss, Pass(codes, residuals, real, x_hat.detach(), logs)
 
@@ -433,20 +435,14 @@ class RQVAE(nn.Module):
         """Code stacks ``(N, T', D)`` at positions ``start ..``, pad ``(N, T')``, current
         observation in env units ``(N, obs_dim)``, optional cache of the positions before
         -> tokens in env units ``(N, T', F)``, cache (see ``decode_z``)."""
-        o = slice(OBS_START, OBS_START + self.cfg.obs_dim)
+        o = self.cfg.layout.obs
         obs_n = (obs - self.norm_mean[o]) / self.norm_std[o]
         x, present = self.decode_z(self.embed(codes), pad, obs_n, past, start)
         return x * self.norm_std + self.norm_mean, present
 
     def fields(self, x: torch.Tensor) -> dict:
         """Split decoded tokens ``(..., F)`` (env units) into G, GL, obs, macro-action."""
-        o, L, a = self.cfg.obs_dim, self.cfg.macro_len, self.cfg.act_dim
-        return {
-            "G": x[..., 0],
-            "GL": x[..., GL_IDX],
-            "obs": x[..., OBS_START : OBS_START + o],
-            "actions": x[..., OBS_START + o :].reshape(*x.shape[:-1], L, a),
-        }
+        return self.cfg.layout.fields(x)
 
     # -- checkpoints ---------------------------------------------------------------------------
 

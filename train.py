@@ -336,10 +336,10 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     rq.eval().requires_grad_(False)
 
     # stage 2: prior on the frozen RQ-VAE's codes, encoded once for every chunk
-    c, o = cfg.context_len, cfg.rqvae.obs_dim
-    pr = prior.Prior(cfg.prior, norm.mean[2 : 2 + o], norm.std[2 : 2 + o]).to(device)
-    mean_o = torch.as_tensor(norm.mean[2 : 2 + o], device=device)
-    std_o = torch.as_tensor(norm.std[2 : 2 + o], device=device)
+    c, o = cfg.context_len, cfg.rqvae.layout.obs
+    pr = prior.Prior(cfg.prior, norm.mean[o], norm.std[o]).to(device)
+    mean_o = torch.as_tensor(norm.mean[o], device=device)
+    std_o = torch.as_tensor(norm.std[o], device=device)
     val_codes = rq.encode(*to(val_chunk)[:2])
     # every chunk's codes encoded once (at the first step, not at all if already trained)
     # when the stage draws at least twice as many chunks as there are; else per batch
@@ -347,7 +347,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     def prior_batch(ch, codes, net=pr):
         tokens, pad, valid = to(ch)
-        obs = tokens[:, c, 2 : 2 + o] * std_o + mean_o  # the current observation, env units
+        obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
         return prior.prior_nll(net(codes, pad, obs), codes, valid & ~pad)
 
     def pr_step(net, rng, gen, B):

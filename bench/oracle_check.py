@@ -87,7 +87,7 @@ def run_policy(name, slots, seeds, act, T: int, noisy: bool) -> np.ndarray:
     """Episodes of a policy acting every step on full observations -> returns ``(R,)``."""
     batch = envs.EnvBatch(name, slots)
     obs = batch.reset(seeds)
-    gens = [torch.Generator().manual_seed(int(s) * 7919 + 23) for s in seeds]
+    gens = evaluate.planner_generators(seeds, stream=23)  # the behavior's noise
     ret = np.zeros(batch.num)
     for _ in range(T):
         if batch.done.all():
@@ -122,7 +122,7 @@ def lookahead(name, batch, live, act, L: int) -> np.ndarray:
 def run_oracle_codes(run, slots, seeds, act, T: int) -> dict:
     """Episodes whose every macro-action is the behavior's own, through the codes."""
     cfg, model, norm = run.cfg, run.model, run.norm
-    name, L, c, o = cfg.env, cfg.macro_len, cfg.context_len, cfg.rqvae.obs_dim
+    name, L, c, lay = cfg.env, cfg.macro_len, cfg.context_len, cfg.rqvae.layout
     batch = envs.EnvBatch(name, slots, cfg.pomdp)
     hist = evaluate.History.start(batch, seeds, T, L)
     err, t = [], 0
@@ -131,11 +131,8 @@ def run_oracle_codes(run, slots, seeds, act, T: int) -> dict:
         live = np.flatnonzero(~batch.done)
         want = lookahead(name, batch, live, act, L)  # (R, L, a) env units
         ctx, pad = evaluate.context_tokens(hist, live, t, L, c, cfg.gamma, norm)
-        cur = np.zeros((len(live), 1, ctx.shape[-1]), np.float32)
-        cur[:, 0, data.OBS_START : data.OBS_START + o] = hist.obs[live, t]
-        cur[:, 0, data.OBS_START + o :] = want.reshape(len(live), -1)
-        cur = norm.normalize(cur)
-        cur[..., data.G_IDX] = cur[..., data.GL_IDX] = 0.0  # both masked in the encoder
+        cur = norm.normalize(lay.build(0.0, 0.0, hist.obs[live, t], want))[:, None]
+        cur[..., lay.G] = cur[..., lay.GL] = 0.0  # both masked in the encoder
         tokens = torch.from_numpy(np.concatenate([ctx, cur], 1))
         pad_t = torch.from_numpy(np.concatenate([pad, np.zeros((len(live), 1), bool)], 1))
         codes = model.rq.encode(tokens, pad_t)  # causal: the context's codes are decide's
@@ -165,12 +162,12 @@ def reconstruction(run, episodes, n: int) -> dict:
     ch = sampler.sample(n, np.random.default_rng(12345))
     x_hat = run.model.rq(ch.tokens, ch.pad, ch.valid)[1].x_hat
     diff = (x_hat - ch.tokens).numpy() * norm.std  # env units
-    o = cfg.rqvae.obs_dim
+    lay = cfg.rqvae.layout
     fields = {
-        "action": slice(data.OBS_START + o, None),
-        "G^(L)": slice(data.GL_IDX, data.GL_IDX + 1),
-        "G": slice(data.G_IDX, data.G_IDX + 1),
-        "obs": slice(data.OBS_START, data.OBS_START + o),
+        "action": lay.act,
+        "G^(L)": slice(lay.GL, lay.GL + 1),
+        "G": slice(lay.G, lay.G + 1),
+        "obs": lay.obs,
     }
     out = {}
     for pos, j in (("current", cfg.context_len), ("next", cfg.context_len + 1)):

@@ -107,10 +107,10 @@ def main(args: QCheckConfig) -> dict:
     spec = envs.get_spec(name)
     regimes = [args.regimes[i % len(args.regimes)] for i in range(args.episodes)]
     batch = envs.EnvBatch(name, regimes, cfg.pomdp)
-    seeds = [args.seed * 100_003 + i for i in range(batch.num)]
+    seeds = evaluate.episode_seeds(args.seed, batch.num)
     T = max(args.pause_at) + 1
     hist = evaluate.History.start(batch, seeds, T + L, L)  # room for the last macro-action
-    gens = [torch.Generator().manual_seed(s * 7919 + 17) for s in seeds]
+    gens = evaluate.planner_generators(seeds)
     rec = {k: [] for k in "score q visits valid Q Q2 executed regime".split()}
     t = 0
     while t < T and not batch.done.all():

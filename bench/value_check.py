@@ -42,11 +42,11 @@ def main(args: ValueCheckConfig):
     )
     ch = sampler.sample(args.chunks, np.random.default_rng(0))
     keep = ch.valid[:, -1]  # the next token is real, so G_t is fully known
-    c, o = cfg.context_len, cfg.rqvae.obs_dim
+    c, lay = cfg.context_len, cfg.rqvae.layout
     tokens, pad = ch.tokens[keep], ch.pad[keep]
     env = run.norm.unnormalize(tokens.numpy())
     codes = model.rq.encode(tokens, pad)
-    obs = torch.from_numpy(env[:, c, 2 : 2 + o])
+    obs = torch.from_numpy(env[:, c, lay.obs])
     node = model.node(obs, codes[:, :c], pad[:, :c])
     P, D, N = len(obs), codes.shape[-1], cfg.planner.n_outcomes
     g = torch.Generator().manual_seed(0)
@@ -56,7 +56,7 @@ def main(args: ValueCheckConfig):
     stacks = torch.cat([codes[:, c : c + 1], cand], 1)  # (P, 1 + S, D): the real one first
     uo = torch.rand(P, stacks.shape[1], N, D, generator=g)
     score = mcts.score_candidates(model, node, stacks, uo, pl)[0]  # (P, 1 + S)
-    real_G = torch.from_numpy(env[:, c, 0])
+    real_G = torch.from_numpy(env[:, c, lay.G])
     r = np.corrcoef(score[:, 0].numpy(), real_G.numpy())[0, 1]
     rank = (score[:, 1:] > score[:, :1]).float().mean().item()
     print(f"{P} chunks: corr(predicted score of the real stack, realized G_t) = {r:.3f}")

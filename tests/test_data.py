@@ -210,6 +210,21 @@ def test_chunks_shapes_masks_and_normalizer_round_trip():
     np.testing.assert_allclose(norm.unnormalize(x[:, 2:5], 2, 5), norm.unnormalize(x)[:, 2:5])
 
 
+def test_token_layout_builds_and_reads_back_every_field():
+    lay = data.TokenLayout(obs_dim=3, act_dim=2, L=2)
+    assert lay.size == 2 + 3 + 2 * 2
+    G, GL = np.array([1.0, 2.0]), np.array([0.5, -0.5])
+    obs, act = np.arange(6.0).reshape(2, 3), np.arange(8.0).reshape(2, 2, 2)
+    x = lay.build(G, GL, obs, act)
+    np.testing.assert_array_equal(x, np.concatenate([G[:, None], GL[:, None], obs,
+                                                     act.reshape(2, 4)], -1))  # fmt: skip
+    np.testing.assert_array_equal(lay.build(G, GL, obs, act.reshape(2, 4)), x)  # flattened m
+    f = lay.fields(torch.from_numpy(x))
+    np.testing.assert_array_equal(f["actions"].numpy(), act)
+    np.testing.assert_array_equal(f["obs"].numpy(), obs)
+    assert f["G"].tolist() == [1.0, 2.0] and f["GL"].tolist() == [0.5, -0.5]
+
+
 def test_split_is_by_episode_and_seeded():
     eps = make_episodes(n=20)
     tr, va = data.split_episodes(eps, 0.1, seed=0)
