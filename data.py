@@ -416,7 +416,7 @@ class TokenTable:
     token when the episode terminated (and ``absorbing``), end padding when it was truncated.
     """
 
-    def __init__(self, episodes: list[Episode], L: int, gamma: float, absorbing: bool = True):
+    def __init__(self, episodes: list[Episode], L: int, gamma: float, absorbing: bool = False):
         self.L = L
         self.obs_dim = episodes[0].observations.shape[-1]
         self.act_dim = episodes[0].actions.shape[-1]
@@ -545,7 +545,7 @@ class ChunkSampler:
         c: int,
         gamma: float,
         normalizer: Normalizer | None = None,
-        absorbing: bool = True,
+        absorbing: bool = False,
     ):
         self.table = TokenTable(episodes, L, gamma, absorbing)
         self.c, self.L = c, L

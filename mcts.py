@@ -21,7 +21,7 @@ node, ``N`` outcomes, ``D`` depth, ``c`` context length, ``Nn`` nodes per tree (
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -55,10 +55,6 @@ class PlannerConfig:
     """xi per depth for TopKTempCat (one value = all depths)."""
     sample_top: tuple[float, ...] = (0.25,)
     """rho per depth: codes kept by TopKTempCat, a fraction of K (< 1) or a count."""
-    value_scale: float = 0.0
-    """Smallest Q span of the per-tree min-max normalization, in return units (0 = pure
-    min-max). With a span floor, value differences far below the return scale cannot
-    outvote the prior."""
     value: str = "full"
     """How a candidate is scored: full (``G^(L) + gamma^L G(next)``) | gl-only (``G^(L)``,
     no next-token value) | blind (the full scores shuffled among each node's candidates
@@ -131,7 +127,6 @@ class Tree:
     prior: np.ndarray  # softmax(logit / T) over the valid siblings
     Q: np.ndarray
     N: np.ndarray
-    obs: torch.Tensor | None = field(default=None, repr=False)  # (R, Nn, obs_dim), device
 
     @property
     def num_levels(self) -> int:
@@ -332,7 +327,6 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
         prior=sibling_softmax(logit, valid, widths, n_slots, cfg.puct_temperature),
         Q=cat("score", 0.0).astype(np.float64),
         N=np.zeros((R, Nn), np.int64),
-        obs=torch.cat([obs.unsqueeze(1)] + [lv["obs"] for lv in levels], 1),
     )
     return tree
 
@@ -364,12 +358,12 @@ def puct_scores(q, n_parent, n_child, prior, c1: float, c2: float):
     return q + explore * prior
 
 
-def minmax(q, valid, floor: float = 0.0):
-    """Per-tree min-max normalization of Q over the valid edges: ``(q - min) / span`` with
-    ``span = max(max - min, floor)``; 0 everywhere if all values are equal and no floor."""
+def minmax(q, valid):
+    """Per-tree min-max normalization of Q over the valid edges: ``(q - min) / (max - min)``;
+    0 everywhere if all values are equal."""
     lo = np.where(valid, q, np.inf).min(1, keepdims=True)
     hi = np.where(valid, q, -np.inf).max(1, keepdims=True)
-    span = np.maximum(hi - lo, floor)
+    span = hi - lo
     return np.where(span > 1e-12, (q - lo) / np.where(span > 1e-12, span, 1.0), 0.0)
 
 
@@ -406,7 +400,7 @@ def search(tree: Tree, cfg: PlannerConfig, iterations: int | None = None) -> Tre
     for _ in range(iterations):
         # NOTE(deviation): the paper does not say how Q enters P-UCT; c1 = 1.25, c2 = 19652
         # assume values in [0, 1], so Q is min-max normalized per tree (MuZero practice).
-        qn = minmax(tree.Q, tree.valid, cfg.value_scale)
+        qn = minmax(tree.Q, tree.valid)
         node = np.zeros(R, dtype=np.int64)
         alive = np.ones(R, dtype=bool)
         path = np.full((R, H), -1, dtype=np.int64)

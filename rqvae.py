@@ -135,7 +135,8 @@ def rqvae_loss(x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_
     partial ``(D, B, T, d)``. Squared errors are averaged over features and over the real
     tokens of the batch, so the numbers do not depend on the batch size.
 
-    -> (total, dict of parts): ``recon`` (weighted), ``commit``, and per-field MSE.
+    -> (total, dict of parts): ``recon`` (weighted) and ``commit`` (``field_errors`` has
+    the per-field MSE).
     """
     n = valid.sum().clamp(min=1)
     err = (x_hat - x).pow(2)  # (B, T, F)

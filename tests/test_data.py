@@ -159,7 +159,7 @@ def test_terminations_are_absorbing_truncations_are_padding():
     eps = make_episodes(n=2, lengths=[7, 9])  # episode 0 terminates, episode 1 is truncated
     L, g = 3, 0.99
     ep, t = np.array([0, 0, 1]), np.array([7, 10, 9])
-    tok, real = data.TokenTable(eps, L, g).tokens(ep, t)
+    tok, real = data.TokenTable(eps, L, g, absorbing=True).tokens(ep, t)
     assert list(real) == [True, True, False]  # after a fall: a real token; after a time limit: not
     for i in (0, 1):  # the absorbing token: zero returns, the final observation, no action
         assert tok[i, 0] == 0 and tok[i, 1] == 0 and np.all(tok[i, 5:] == 0)
@@ -167,7 +167,7 @@ def test_terminations_are_absorbing_truncations_are_padding():
     _, real = data.TokenTable(eps, L, g, absorbing=False).tokens(ep, t)
     assert not real.any()
     # the sampler also draws the absorbing step as a current token, of terminated episodes only
-    s = data.ChunkSampler(eps, L, 2, g)
+    s = data.ChunkSampler(eps, L, 2, g, absorbing=True)
     assert len(s) == 7 + 1 + 9
     assert set(s.t_of_step[s.ep_of_step == 0]) == set(range(8))
     assert set(s.t_of_step[s.ep_of_step == 1]) == set(range(9))

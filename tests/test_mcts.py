@@ -264,11 +264,10 @@ def test_real_models_plan_without_shape_errors():
     assert greedy.stack.shape == (R, 2)
 
 
-def test_minmax_span_floor_keeps_small_differences_small():
-    q = np.array([[10.0, 10.5, 11.0]])
-    ok = np.ones((1, 3), bool)
-    np.testing.assert_allclose(mcts.minmax(q, ok), [[0.0, 0.5, 1.0]])
-    np.testing.assert_allclose(mcts.minmax(q, ok, floor=10.0), [[0.0, 0.05, 0.1]])
+def test_minmax_spans_each_tree():
+    q = np.array([[1.0, 1.5, 2.0], [5.0, 7.0, 9.0]])
+    ok = np.ones_like(q, bool)
+    np.testing.assert_allclose(mcts.minmax(q, ok), [[0.0, 0.5, 1.0], [0.0, 0.5, 1.0]])
 
 
 def test_value_blind_shuffles_scores_among_a_nodes_own_candidates():
