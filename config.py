@@ -391,9 +391,9 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
                 f"{cfg.env}: the folder mixes the files of two runs"
             )
     rq = rqvae.RQVAE.from_checkpoint(rq_ck["model"], cfg.rqvae).to(device)
-    pr = prior.Prior.from_checkpoint(pr_ck["model"], cfg.prior).to(device)
+    pr = prior.load(pr_ck["model"], cfg.prior).to(device)
     norm = data.Normalizer.from_state_dict(rq_ck["normalizer"])
-    return Run(run, prior.LatentModel(rq, pr), norm, cfg)
+    return Run(run, prior.planner_model(rq, pr), norm, cfg)
 
 
 # --------------------------------------------------------------------------- data

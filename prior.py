@@ -213,6 +213,10 @@ class Prior(nn.Module):
         h, cache = self.trunk_states(ctx, pad, obs)
         return h[:, -1], cache
 
+    def select_cache(self, cache, index: torch.Tensor):
+        """The rows ``index`` ``(N',)`` of a ``context_state`` cache (repeats allowed)."""
+        return expand_cache(cache, index)
+
     def next_state(self, cache, cur, obs):
         """h ``(N, w)`` predicting the next stack (position c+1) given the current stack
         ``cur`` ``(N, D)``, from a context cache whose rows match ``cur``."""
@@ -221,28 +225,18 @@ class Prior(nn.Module):
         h, _ = self.trunk_states(cur.unsqueeze(1), pad, obs, cache, start=c, first=False)
         return h[:, -1]
 
-    def sample_from(
-        self,
-        h,
-        n_coarse: int,
-        n_complete: int = 1,
-        temperature=1.0,
-        top=0.25,
-        generator=None,
-        u=None,
-    ):
+    def sample_from(self, h, n_coarse: int, n_complete: int, temperature, top, u):
         """Alg. ``SampleStack`` from trunk states h ``(N, w)``, depth by depth, all rows at
         once: ``n_coarse`` depth-1 draws per row, each completed ``n_complete`` times to depth
-        D. ``temperature`` / ``top``: one value or one per depth. ``u`` ``(N, n, D)`` are the
-        uniforms to draw with (from ``generator`` when not given); depth 1 reads
-        ``u[:, ::n_complete, 0]``. -> stacks ``(N, n, D)``, untempered log-probabilities
-        ``(N, n)`` of the whole stack, ``n = n_coarse * n_complete``.
+        D. ``temperature`` / ``top``: one value or one per depth (temperature 0: the argmax).
+        ``u`` ``(N, n, D)`` are the uniforms to draw with (the planner gives every root its
+        own stream); depth 1 reads ``u[:, ::n_complete, 0]``. -> stacks ``(N, n, D)``,
+        untempered log-probabilities ``(N, n)`` of the whole stack, ``n = n_coarse *
+        n_complete``.
         """
         D = self.cfg.depth
         temps, tops = per_depth(temperature, D), per_depth(top, D)
         N, n = h.shape[0], n_coarse * n_complete
-        if u is None:
-            u = torch.rand(N, n, D, generator=generator, device=h.device)
         logits = self.head_logits(h, None, 0)
         k1 = top_k_temp_cat(logits, temps[0], tops[0], u=u[:, ::n_complete, 0])  # (N, M)
         k1 = k1.repeat_interleave(n_complete, 1)  # (N, n)
@@ -257,52 +251,6 @@ class Prior(nn.Module):
             partial = partial + self.code_emb(k)
         return torch.stack(codes, -1), logp
 
-    def log_prob_from(self, h, stacks):
-        """Untempered ``log p(stack)`` summed over depths: h ``(N, w)``, stacks ``(N, m, D)``
-        -> ``(N, m)``."""
-        h = h.unsqueeze(1).expand(-1, stacks.shape[1], -1)
-        e = self.code_emb(stacks)
-        partial = shallower_sums(e)
-        logp = 0
-        for l in range(self.cfg.depth):
-            lp = F.log_softmax(self.head_logits(h, partial[:, :, l], l), -1)
-            logp = logp + lp.gather(-1, stacks[..., l : l + 1]).squeeze(-1)
-        return logp
-
-    def _h(self, obs, ctx, pad, cur):
-        h, cache = self.context_state(obs, ctx, pad)
-        return h if cur is None else self.next_state(cache, cur, obs)
-
-    @torch.no_grad()
-    def sample(
-        self,
-        obs,
-        ctx,
-        pad,
-        n_coarse: int,
-        n_complete: int = 1,
-        temperature=1.0,
-        top=0.25,
-        generator=None,
-        cur=None,
-        u=None,
-    ):
-        """``sample_from`` for contexts ``(N, c, D)``; with ``cur`` ``(N, D)`` the stacks of
-        the next step given the current one (the outcomes)."""
-        h = self._h(obs, ctx, pad, cur)
-        return self.sample_from(h, n_coarse, n_complete, temperature, top, generator, u)
-
-    @torch.no_grad()
-    def log_prob(self, obs, ctx, pad, stacks, cur=None) -> torch.Tensor:
-        """``log_prob_from`` for contexts: stacks ``(N, m, D)`` -> ``(N, m)``."""
-        return self.log_prob_from(self._h(obs, ctx, pad, cur), stacks)
-
-    @torch.no_grad()
-    def greedy(self, obs, ctx, pad, cur=None) -> torch.Tensor:
-        """The argmax code at each depth (the H = 0 ablation): -> ``(N, D)``."""
-        stacks, _ = self.sample(obs, ctx, pad, 1, 1, temperature=0.0, top=1, cur=cur)
-        return stacks[:, 0]
-
     # -- checkpoints ---------------------------------------------------------------------------
 
     def checkpoint(self) -> dict:
@@ -314,6 +262,31 @@ class Prior(nn.Module):
         model = cls(load_config(PriorConfig, ckpt["config"], expect, "prior"))
         model.load_state_dict(ckpt["model"])
         return model
+
+
+# --------------------------------------------------------------------------- construction
+
+# The seam to swap the prior: train.py, config.load_run, the tests and the benches build,
+# train, load and wrap it only through these four functions. Another prior class swaps in
+# here (and in PRIOR_PRESETS) if it offers what ``Prior`` offers them: ``forward(codes, pad,
+# obs)`` -> logits ``(B, T, D, K)``, ``context_state``, ``select_cache``, ``next_state``,
+# ``sample_from``, ``checkpoint`` (README "Changing the method").
+
+
+def build(cfg: PriorConfig, obs_mean=None, obs_std=None) -> Prior:
+    """The stage-2 model of ``cfg``; ``obs_mean`` / ``obs_std`` normalize its observation."""
+    return Prior(cfg, obs_mean, obs_std)
+
+
+def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
+    """The model of a ``checkpoint()``; with ``expect``, another config is a clear error."""
+    return Prior.from_checkpoint(ckpt, expect)
+
+
+def loss(model, codes, pad, obs, mask) -> dict:
+    """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
+    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units."""
+    return prior_nll(model(codes, pad, obs), codes, mask)
 
 
 # --------------------------------------------------------------------------- planner adapter
@@ -343,12 +316,14 @@ class LatentModel:
 
     @torch.no_grad()
     def sample(self, node, n_coarse, n_complete, u, temperature, top):
-        return self.prior.sample_from(node["h"], n_coarse, n_complete, temperature, top, u=u)
+        return self.prior.sample_from(node["h"], n_coarse, n_complete, temperature, top, u)
 
     @torch.no_grad()
     def greedy(self, node):
-        stacks, _ = self.prior.sample_from(node["h"], 1, 1, temperature=0.0, top=1)
-        return stacks[:, 0]
+        """The argmax code at each depth (the H = 0 ablation): -> ``(P, D)``."""
+        h = node["h"]
+        u = torch.zeros(h.shape[0], 1, self.prior.cfg.depth, device=h.device)  # unused at T 0
+        return self.prior.sample_from(h, 1, 1, 0.0, 1, u)[0][:, 0]
 
     def _decode(self, node, stacks):
         """Decode stacks ``(P, S, s, D)`` placed after each node's context -> fields of the
@@ -375,11 +350,6 @@ class LatentModel:
         return out
 
     @torch.no_grad()
-    def log_prob(self, node, stacks):
-        """Untempered prior log-probability ``(P, S)`` of candidate stacks ``(P, S, D)``."""
-        return self.prior.log_prob_from(node["h"], stacks)
-
-    @torch.no_grad()
     def current_return(self, node, stacks):
         """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``."""
         return self.decode_current(node, stacks)["GL"]
@@ -390,9 +360,9 @@ class LatentModel:
         P, S, D = stacks.shape
         idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
         h = self.prior.next_state(
-            expand_cache(node["pcache"], idx), stacks.reshape(P * S, D), node["obs"][idx]
+            self.prior.select_cache(node["pcache"], idx), stacks.reshape(P * S, D), node["obs"][idx]
         )
-        out, _ = self.prior.sample_from(h, n, 1, temperature, top, u=u.reshape(P * S, n, D))
+        out, _ = self.prior.sample_from(h, n, 1, temperature, top, u.reshape(P * S, n, D))
         return out.reshape(P, S, n, D)
 
     @torch.no_grad()
@@ -407,3 +377,8 @@ class LatentModel:
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``, clipped to [-1, 1]."""
         return self.decode_current(node, stack[:, None])["actions"][:, 0]
+
+
+def planner_model(rqvae_model, prior_model) -> LatentModel:
+    """The frozen stage-1 and stage-2 models as the planner's ``mcts.PlannerModel``."""
+    return LatentModel(rqvae_model, prior_model)

@@ -337,7 +337,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     # stage 2: prior on the frozen RQ-VAE's codes, encoded once for every chunk
     c, o = cfg.context_len, cfg.rqvae.layout.obs
-    pr = prior.Prior(cfg.prior, norm.mean[o], norm.std[o]).to(device)
+    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o]).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
     std_o = torch.as_tensor(norm.std[o], device=device)
     val_codes = rq.encode(*to(val_chunk)[:2])
@@ -348,7 +348,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     def prior_batch(ch, codes, net=pr):
         tokens, pad, valid = to(ch)
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        return prior.prior_nll(net(codes, pad, obs), codes, valid & ~pad)
+        return prior.loss(net, codes, pad, obs, valid & ~pad)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)

@@ -37,7 +37,7 @@ def models(context_len: int):
         context_len=context_len,
         **prior.PRIOR_PRESETS["cpu"],
     )
-    return prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
+    return prior.planner_model(rqvae.RQVAE(rq_cfg), prior.build(pr_cfg))
 
 
 def time_decision(model, cfg, R, c, repeats):

@@ -53,7 +53,7 @@ def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overr
         context_len=context_len,
         **{**prior.PRIOR_PRESETS["tiny"], **pr_over},
     )
-    return prior.LatentModel(rqvae.RQVAE(rq_cfg), prior.Prior(pr_cfg))
+    return prior.planner_model(rqvae.RQVAE(rq_cfg), prior.build(pr_cfg))
 
 
 def falling_episodes(n=150, T=40, p_fall=0.08, seed=0):

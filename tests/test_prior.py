@@ -35,7 +35,7 @@ def markov_codes(n, T, K, seed):
 
 def fit(cfg, codes, steps, obs=None, seed=0, lr=3e-3):
     torch.manual_seed(seed)
-    model = prior.Prior(cfg)
+    model = prior.build(cfg)
     opt = torch.optim.Adam(model.parameters(), lr)
     n, T, _ = codes.shape
     g = torch.Generator().manual_seed(seed)
@@ -66,20 +66,34 @@ def test_learns_a_markov_chain_well_below_uniform():
     assert out["bits_per_code"] > 0
 
 
+def stack_log_prob(model, h, stacks):
+    """The plain definition: sum over depths of the head's log-softmax at each stack's code,
+    h ``(N, w)``, stacks ``(N, m, D)`` -> ``(N, m)``."""
+    h = h.unsqueeze(1).expand(-1, stacks.shape[1], -1)
+    partial = prior.shallower_sums(model.code_emb(stacks))
+    lp = 0
+    for l in range(stacks.shape[-1]):
+        logp = torch.log_softmax(model.head_logits(h, partial[:, :, l], l), -1)
+        lp = lp + logp.gather(-1, stacks[..., l : l + 1]).squeeze(-1)
+    return lp
+
+
 def test_stack_probabilities_sum_to_one():
     torch.manual_seed(0)
     cfg = tiny(codebook_size=4, depth=2)
-    model = prior.Prior(cfg).eval()
+    model = prior.build(cfg).eval()
     stacks = torch.tensor(list(itertools.product(range(4), repeat=2)))  # (16, 2)
     N = 3
     obs = torch.randn(N, 2)
     ctx = torch.randint(4, (N, 3, 2))
     pad = torch.tensor([[True, False, False], [False] * 3, [True, True, False]])
-    lp = model.log_prob(obs, ctx, pad, stacks.expand(N, -1, -1))
+    h, cache = model.context_state(obs, ctx, pad)
+    lp = stack_log_prob(model, h, stacks.expand(N, -1, -1))
     torch.testing.assert_close(lp.exp().sum(-1), torch.ones(N))
-    lp_next = model.log_prob(obs, ctx, pad, stacks.expand(N, -1, -1), cur=ctx[:, 0])
+    h_next = model.next_state(cache, ctx[:, 0], obs)
+    lp_next = stack_log_prob(model, h_next, stacks.expand(N, -1, -1))
     torch.testing.assert_close(lp_next.exp().sum(-1), torch.ones(N))
-    # teacher forcing agrees with the planner's query
+    # teacher forcing (the training loss) agrees with the planner's query
     full = torch.cat([ctx, stacks[5].expand(N, 1, 2)], 1)
     logits = model(
         torch.cat([full, full[:, :1]], 1), torch.cat([pad, torch.zeros(N, 2, dtype=bool)], 1), obs
@@ -93,7 +107,7 @@ def test_stack_probabilities_sum_to_one():
 
 def test_causal_over_positions():
     torch.manual_seed(0)
-    model = prior.Prior(tiny()).eval()
+    model = prior.build(tiny()).eval()
     codes = torch.randint(8, (4, 5, 2))
     pad = torch.zeros(4, 5, dtype=torch.bool)
     obs = torch.randn(4, 2)
@@ -157,33 +171,31 @@ def test_top_k_temp_cat():
 
 def test_batched_sampling_shapes_greedy_and_seeding():
     torch.manual_seed(0)
-    model = prior.Prior(tiny(depth=3)).eval()
+    model = prior.build(tiny(depth=3)).eval()
     N = 5
     obs, ctx = torch.randn(N, 2), torch.randint(8, (N, 3, 3))
     pad = torch.zeros(N, 3, dtype=torch.bool)
-    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
-    s1, lp1 = model.sample(
-        obs, ctx, pad, 4, 2, temperature=(1.0, 0.5, 0.5), top=(4, 4, 2), generator=g1
-    )
-    s2, lp2 = model.sample(
-        obs, ctx, pad, 4, 2, temperature=(1.0, 0.5, 0.5), top=(4, 4, 2), generator=g2
-    )
+    h, _ = model.context_state(obs, ctx, pad)
+    u = torch.rand(N, 8, 3, generator=torch.Generator().manual_seed(1))
+    temps, tops = (1.0, 0.5, 0.5), (4, 4, 2)
+    s1, lp1 = model.sample_from(h, 4, 2, temps, tops, u)
+    s2, lp2 = model.sample_from(h, 4, 2, temps, tops, u.clone())
     assert s1.shape == (N, 8, 3) and lp1.shape == (N, 8)
-    assert torch.equal(s1, s2) and torch.equal(lp1, lp2)
+    assert torch.equal(s1, s2) and torch.equal(lp1, lp2)  # the uniforms decide the draw
     assert torch.equal(s1[:, 0::2, 0], s1[:, 1::2, 0])  # J completions share the coarse code
-    torch.testing.assert_close(lp1, model.log_prob(obs, ctx, pad, s1))
-    greedy = model.greedy(obs, ctx, pad)
-    lp_all = model.log_prob(obs, ctx, pad, greedy.unsqueeze(1))
-    assert greedy.shape == (N, 3) and torch.isfinite(lp_all).all()
+    torch.testing.assert_close(lp1, stack_log_prob(model, h, s1))  # untempered
+    greedy, lp_g = model.sample_from(h, 1, 1, 0.0, 1, torch.zeros(N, 1, 3))
+    assert torch.equal(greedy[:, 0, 0], model.head_logits(h, None, 0).argmax(-1))
+    torch.testing.assert_close(lp_g, stack_log_prob(model, h, greedy))
     with pytest.raises(ValueError, match="per-depth"):
-        model.sample(obs, ctx, pad, 2, temperature=(1.0, 1.0))
+        model.sample_from(h, 2, 1, (1.0, 1.0), 0.25, u[:, :2])
 
 
 def test_checkpoint_round_trip_and_mismatch_with_rqvae():
     torch.manual_seed(0)
     cfg = tiny()
-    model = prior.Prior(cfg).eval()
-    back = prior.Prior.from_checkpoint(model.checkpoint(), expect=cfg).eval()
+    model = prior.build(cfg).eval()
+    back = prior.load(model.checkpoint(), expect=cfg).eval()
     codes = torch.randint(8, (2, 5, 2))
     pad = torch.zeros(2, 5, dtype=torch.bool)
     obs = torch.randn(2, 2)
@@ -197,7 +209,7 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
     with pytest.raises(ValueError, match="depth"):
         prior.check_compatible(tiny(depth=1), rq)
     with pytest.raises(ValueError, match="another config"):
-        prior.Prior.from_checkpoint(model.checkpoint(), expect=tiny(width=64))
+        prior.load(model.checkpoint(), expect=tiny(width=64))
 
 
 def test_latent_model_cached_queries_match_full_passes():
@@ -237,6 +249,8 @@ def test_latent_model_cached_queries_match_full_passes():
                 )
     u = torch.rand(P, S, n, 2, generator=torch.Generator().manual_seed(0))
     out = model.sample_outcomes(node, stacks, n, u, 1.0, 1.0)
+    _, cache = pr.context_state(obs, ctx, pad)
     for s in range(S):
-        ref, _ = pr.sample(obs, ctx, pad, n, 1, 1.0, 1.0, cur=stacks[:, s], u=u[:, s])
+        h = pr.next_state(cache, stacks[:, s], obs)
+        ref, _ = pr.sample_from(h, n, 1, 1.0, 1.0, u[:, s])
         assert torch.equal(out[:, s], ref)

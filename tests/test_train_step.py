@@ -108,7 +108,7 @@ def test_stage1_step_matches_the_plain_formulas(sampler, depth):
 def test_depth_head_matches_the_concatenation(sampler, depth):
     _, pcfg = tiny(depth)
     torch.manual_seed(0)
-    model = prior.Prior(pcfg)
+    model = prior.build(pcfg)
     codes = torch.randint(pcfg.codebook_size, (16, 5, depth))
     pad = torch.zeros(16, 5, dtype=torch.bool)
     pad[:3, :2] = True
