@@ -116,26 +116,27 @@ class Stopped(Exception):
     """Raised by ``--stop-after``: the stage saved a resumable checkpoint and stopped."""
 
 
-def train_stage(
-    name,
-    model,
-    step_fn,
-    val_fn,
-    s: StageConfig,
-    cfg: TrainConfig,
-    run: Path,
-    logger: Logger | None,
-    extra: dict,
-    device,
-    ranks: Ranks,
-) -> None:
+@dataclass
+class Job:
+    """What both stages of one training run share."""
+
+    cfg: TrainConfig
+    run: Path
+    logger: Logger | None  # rank 0 only
+    device: str
+    ranks: Ranks
+
+
+def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, saved: dict) -> None:
     """The loop shared by both stages: AdamW, schedule, clipping, logs, validation,
-    periodic atomic checkpoints with every rank's RNG state, resume from ``run/{name}.pt``.
+    periodic atomic checkpoints with every rank's RNG state (and ``saved``, e.g. the
+    normalizer), resume from ``run/{name}.pt``.
 
     Under torchrun the model is wrapped in DistributedDataParallel (gradients averaged over
     ranks; ``step_fn(net, ...)`` gets the wrapper), each rank draws its own batches, and only
     rank 0 logs, validates and writes. At the end every rank's parameters and buffers must
     hash the same (the fingerprints go into the checkpoint)."""
+    cfg, run, logger, device, ranks = job.cfg, job.run, job.logger, job.device, job.ranks
     path = run / f"{name}.pt"
     params = [p for p in model.parameters() if p.requires_grad]
     # fused: one kernel for the whole update (the same arithmetic, 5x faster than the
@@ -174,7 +175,7 @@ def train_stage(
     def save(done: bool, **more):
         states = ranks.gather(config.rng_state(rng, gen))  # a collective: every rank calls it
         if ranks.main:
-            config.save_stage(path, model, opt, step, done, cfg, states, **extra, **more)
+            config.save_stage(path, model, opt, step, done, cfg, states, **saved, **more)
 
     bar = tqdm(total=s.steps, initial=step, desc=name, unit="step", disable=not ranks.main)
     t0, step0 = time.time(), step
@@ -226,6 +227,12 @@ def train_stage(
     if len(set(prints)) > 1:
         raise RuntimeError(f"{name}: the ranks' parameters or codebooks diverged: {prints}")
     save(True, fingerprints=prints)
+
+
+# --------------------------------------------------------------------------- torchrun
+# Everything multi-process lives here (and in train_stage's DDP wrap, the rank-0-only
+# logging and the RNG gather; rqvae.py keeps the codebook equal across ranks): a plain
+# ``python train.py`` is rank 0 of 1 and none of it runs.
 
 
 def fingerprint(model: torch.nn.Module) -> str:
@@ -319,9 +326,9 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         run.mkdir(parents=True, exist_ok=True)
         config.save_config(cfg, run)
         logger = Logger(run)
-    extra = {"normalizer": norm.state_dict(), "dataset": cfg.dataset}
+    job = Job(cfg, run, logger, device, ranks)
+    saved = {"normalizer": norm.state_dict(), "dataset": cfg.dataset}
     to = lambda ch: (ch.tokens.to(device), ch.pad.to(device), ch.valid.to(device))
-    stage = lambda *a: train_stage(*a, cfg, run, logger, extra, device, ranks)
 
     # stage 1: RQ-VAE
     rq = rqvae.RQVAE(cfg.rqvae, norm.mean, norm.std).to(device)
@@ -332,7 +339,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     def rq_val():
         return rq(*to(val_chunk))[1].logs
 
-    stage("rqvae", rq, rq_step, rq_val, cfg.stage1)
+    train_stage(job, "rqvae", rq, rq_step, rq_val, cfg.stage1, saved)
     rq.eval().requires_grad_(False)
 
     # stage 2: prior on the frozen RQ-VAE's codes, encoded once for every chunk
@@ -362,8 +369,9 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         out = prior_batch(ch, codes, net)
         return out["nll"], out
 
-    extra["rqvae_file"] = str(run / "rqvae.pt")
-    stage("prior", pr, pr_step, lambda: prior_batch(val_chunk, val_codes), cfg.stage2)
+    pr_val = lambda: prior_batch(val_chunk, val_codes)
+    saved_pr = {**saved, "rqvae_file": str(run / "rqvae.pt")}  # the stage-1 file it used
+    train_stage(job, "prior", pr, pr_step, pr_val, cfg.stage2, saved_pr)
     if logger:
         logger.tb.close()
     return run

@@ -59,10 +59,11 @@ def run_fit(train, config, cfg, episodes, steps, wrap=None):
     gives a context manager to run each stage in. -> {stage: seconds}."""
     seconds, real_stage = {}, train.train_stage
 
-    def timed_stage(name, *a, **k):
+    def timed_stage(*a, **k):
+        name = next(x for x in a if isinstance(x, str))  # the stage's name, in any version
         with wrap(name) if wrap else contextlib.nullcontext():
             t0 = time.perf_counter()
-            real_stage(name, *a, **k)
+            real_stage(*a, **k)
             seconds[name] = time.perf_counter() - t0
 
     cfg.stage1.steps = cfg.stage2.steps = steps
