@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 import collect
 import data
@@ -64,6 +65,40 @@ class EvalSettings:
     """Cut episodes at this many steps (0 = the env's horizon)."""
     replan_every: int = 0
     """Primitive steps executed per decision (0 = L, the whole macro-action)."""
+
+
+DERIVED = {
+    "rqvae.obs-dim": "the dataset",
+    "rqvae.act-dim": "the dataset",
+    "rqvae.macro-len": "--macro-len",
+    "rqvae.context-len": "--context-len",
+    "prior.obs-dim": "the dataset",
+    "prior.context-len": "--context-len",
+    "prior.codebook-size": "--rqvae.codebook-size",
+    "prior.depth": "--rqvae.depth",
+    "planner.macro-len": "--macro-len",
+    "planner.gamma": "--gamma",
+}
+"""Stage-config fields that one source sets for all stages (``sync``): not flags of their
+own, so ``--help`` does not list them and passing one is an error that names the source."""
+
+
+def without_derived(cls, section: str):
+    """The stage config ``cls`` as the command line sees it: the same dataclass with its
+    ``DERIVED`` fields hidden from tyro (the stage files stay free of tyro)."""
+    hints = typing.get_type_hints(cls)
+    hidden = [k.split(".")[1].replace("-", "_") for k in DERIVED if k.startswith(section + ".")]
+    fields = [
+        (f.name, tyro.conf.Suppress[hints[f.name]], dataclasses.field(default=f.default))
+        for f in dataclasses.fields(cls)
+        if f.name in hidden
+    ]
+    return dataclasses.make_dataclass(cls.__name__, fields, bases=(cls,))
+
+
+RQVAEFlags = without_derived(rqvae.RQVAEConfig, "rqvae")
+PriorFlags = without_derived(prior.PriorConfig, "prior")
+PlannerFlags = without_derived(mcts.PlannerConfig, "planner")
 
 
 @dataclass
@@ -113,9 +148,9 @@ class TrainConfig:
     stop_after: int = 0
     """Stop a stage at this step with a resumable checkpoint (time-limited jobs; 0 = never);
     `--resume` then trains to the end."""
-    rqvae: rqvae.RQVAEConfig = field(default_factory=rqvae.RQVAEConfig)
-    prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
-    planner: mcts.PlannerConfig = field(default_factory=mcts.PlannerConfig)
+    rqvae: RQVAEFlags = field(default_factory=RQVAEFlags)
+    prior: PriorFlags = field(default_factory=PriorFlags)
+    planner: PlannerFlags = field(default_factory=PlannerFlags)
     stage1: StageConfig = field(default_factory=StageConfig)
     stage2: StageConfig = field(default_factory=StageConfig)
     eval: EvalSettings = field(default_factory=EvalSettings)
@@ -159,9 +194,9 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         dataset=dataset,
         data_size=collect.default_size(env),
         preset=preset,
-        rqvae=rqvae.RQVAEConfig(**rqvae.RQVAE_PRESETS[stage]),
-        prior=prior.PriorConfig(**prior.PRIOR_PRESETS[stage]),
-        planner=mcts.PlannerConfig(**mcts.PLANNER_PRESETS[stage]),
+        rqvae=RQVAEFlags(**rqvae.RQVAE_PRESETS[stage]),
+        prior=PriorFlags(**prior.PRIOR_PRESETS[stage]),
+        planner=PlannerFlags(**mcts.PLANNER_PRESETS[stage]),
         stage1=StageConfig(**p["stage1"]),
         stage2=StageConfig(**p["stage2"]),
         eval=EvalSettings(**p.get("eval", {})),
@@ -177,21 +212,6 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
 
 
 # --------------------------------------------------------------------------- derived sizes
-
-DERIVED = {
-    "rqvae.obs-dim": "the dataset",
-    "rqvae.act-dim": "the dataset",
-    "rqvae.macro-len": "--macro-len",
-    "rqvae.context-len": "--context-len",
-    "prior.obs-dim": "the dataset",
-    "prior.context-len": "--context-len",
-    "prior.codebook-size": "--rqvae.codebook-size",
-    "prior.depth": "--rqvae.depth",
-    "planner.macro-len": "--macro-len",
-    "planner.gamma": "--gamma",
-}
-"""Stage-config fields that one source sets for all stages: ``--help`` lists them, but they
-are not flags of their own."""
 
 
 def reject_derived(argv, source: dict[str, str] | None = None) -> None:

@@ -43,7 +43,7 @@ class EvalConfig:
     checkpoint: str = ""
     """Run directory written by train.py (holds rqvae.pt, prior.pt, config.json)."""
     eval: EvalSettings = field(default_factory=EvalSettings)
-    planner: mcts.PlannerConfig = field(default_factory=mcts.PlannerConfig)
+    planner: config.PlannerFlags = field(default_factory=config.PlannerFlags)
     """Planner settings (defaults: those the run was trained with)."""
     compare: tuple[str, ...] = ()
     """Planner settings to run side by side on the same episodes, e.g. tree_depth=0."""

@@ -111,6 +111,10 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path):
     assert r.returncode != 0 and "comes from --context-len" in r.stderr
     r = cli("train.py", "--prior.depth=2")
     assert r.returncode != 0 and "comes from --rqvae.depth" in r.stderr
+    shown = cli("train.py", "--help").stdout + cli("evaluate.py", "--help").stdout
+    assert "--rqvae.codebook-size" in shown and "--macro-len" in shown
+    for flag in config.DERIVED:  # ... and --help does not list them
+        assert f"--{flag} " not in shown, flag
 
 
 def test_a_run_folder_with_a_broken_config_is_one_clear_error(tiny_data, tmp_path):
