@@ -129,7 +129,8 @@ class TrainConfig:
     absorbing: bool = False
     """Terminations are absorbing: the token after a fall is a training target with zero
     return (DESIGN.md "Terminations are absorbing"). Off by default: on Hopper medium it
-    scored lower than leaving that token unsupervised padding, like a truncation (README)."""
+    scored lower than leaving that token unsupervised padding, like a truncation
+    (docs/results.md)."""
     val_frac: float = 0.05
     """Episodes held out for validation losses."""
     data_dir: str = "data"
@@ -162,7 +163,7 @@ TRAIN_PRESETS = {
                   stage2=dict(steps=100_000, batch_size=512, lr=1e-4, warmup=2000)),
     # NOTE(deviation): 2 CPU cores allow a few thousand steps per stage, so the cpu preset
     # uses a higher learning rate (3e-4) and batch 256 instead of 1e-4 and 512. 6000 steps,
-    # not 3000: at 3000 the search lost to H = 0 on Hopper medium, at 6000 it wins (README).
+    # not 3000 (docs/results.md).
     "cpu": dict(stage1=dict(steps=6000, batch_size=256, lr=3e-4, warmup=200),
                 stage2=dict(steps=6000, batch_size=256, lr=3e-4, warmup=200)),
     "tiny": dict(stage1=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),

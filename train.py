@@ -8,7 +8,7 @@ Sec. 3.2 (stage 2, on the frozen RQ-VAE's codes), Sec. 4 (evaluation).
     python train.py --env hopper --rqvae.depth 2 --planner.tree-depth 2 --seeds 3
     python train.py --resume runs/<run>               # continue a killed run
     python train.py --env door --dataset expert --pomdp
-    torchrun --standalone --nproc_per_node 4 train.py --preset paper   # DDP (README)
+    torchrun --standalone --nproc_per_node 4 train.py --preset paper   # DDP (docs/benchmarks.md)
 
 Under torchrun both stages run in DistributedDataParallel (NCCL on CUDA, gloo on CPU), each
 rank draws its own batches, rank 0 alone writes; a plain ``python train.py`` initializes
