@@ -417,6 +417,26 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
     return Run(run, prior.planner_model(rq, pr), norm, cfg)
 
 
+def export_run(run_dir: str | Path, out: str | Path) -> Path:
+    """A finished run as a small folder to ship (e.g. ``checkpoints/hopper-medium``): its
+    ``config.json`` (machine-specific settings reset to the defaults) and both checkpoints
+    without the optimizer and RNG states, which only resuming needs. ``load_run`` and
+    ``evaluate.py --checkpoint`` read it like any run."""
+    run, out = Path(run_dir), Path(out)
+    cfg = load_config(run)
+    base = TrainConfig()
+    cfg = dataclasses.replace(cfg, exp_name=out.name, resume="", threads=0, skip_eval=False,
+                              data_dir=base.data_dir, run_dir=base.run_dir)  # fmt: skip
+    for f in ("rqvae.pt", "prior.pt"):
+        ck = load_stage(run / f, finished=True)
+        keep = {k: v for k, v in ck.items() if k not in ("optimizer", "rng")}
+        if "rqvae_file" in keep:  # the stage-1 file stage 2 was trained on: the copy beside it
+            keep["rqvae_file"] = str(out / "rqvae.pt")
+        data.atomic_save({**keep, "train_config": asdict(cfg)}, out / f)
+    save_config(cfg, out)
+    return out
+
+
 # --------------------------------------------------------------------------- data
 
 
