@@ -342,7 +342,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     train_stage(job, "rqvae", rq, rq_step, rq_val, cfg.stage1, saved)
     rq.eval().requires_grad_(False)
 
-    # stage 2: prior on the frozen RQ-VAE's codes, encoded once for every chunk
+    # stage 2: prior on the frozen RQ-VAE's codes (per batch; in long runs a table of them)
     c, o = cfg.context_len, cfg.rqvae.layout.obs
     pr = prior.build(cfg.prior, norm.mean[o], norm.std[o]).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
