@@ -259,6 +259,12 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
 # --------------------------------------------------------------------------- config.json
 
 
+REMOVED = {"PlannerConfig": {"value_scale": 0.0}}
+"""Settings the code no longer has, per config class, with the one value that meant what the
+code now does (value_scale 0: plain min-max). Older config.json files that hold that value
+still load; any other value is the "unknown setting" error, since the run relied on it."""
+
+
 def from_dict(cls, d, where: str):
     """A dataclass from its ``asdict`` (JSON lists back to tuples, sections recursively).
     A missing section or an unknown field is one clear error naming ``where``; a missing
@@ -268,6 +274,8 @@ def from_dict(cls, d, where: str):
         raise ValueError(f"{where}: expected a section of settings, found {type(d).__name__}")
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
+    gone = REMOVED.get(cls.__name__, {})  # settings removed since, at the value now built in
+    d = {k: v for k, v in d.items() if not (k in gone and v == gone[k])}
     missing, unknown = [n for n in names if n not in d], [k for k in d if k not in names]
     sections = [n for n in missing if dataclasses.is_dataclass(hints[n])]
     if sections or unknown:

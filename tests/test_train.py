@@ -122,6 +122,13 @@ def test_a_run_folder_with_a_broken_config_is_one_clear_error(tiny_data, tmp_pat
     r = cli("evaluate.py", "--checkpoint", str(run), "--planner.macro-len", "2")
     assert r.returncode != 0 and "comes from the checkpoint" in r.stderr
     saved = json.loads((run / "config.json").read_text())
+    saved["planner"]["value_scale"] = 0.0  # a removed setting at the value now built in: loads
+    (run / "config.json").write_text(json.dumps(saved))
+    assert config.load_config(run).planner == config.preset_config("tiny", "hopper").planner
+    saved["planner"]["value_scale"] = 0.5  # ... at another value the run relied on: refused
+    (run / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="unknown 'value_scale'"):
+        config.load_config(run)
     del saved["planner"]
     (run / "config.json").write_text(json.dumps(saved))
     r = cli("evaluate.py", "--checkpoint", str(run))
