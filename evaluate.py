@@ -433,7 +433,7 @@ def provenance(run_dir) -> dict:
     sha = lambda b: hashlib.sha256(b).hexdigest()
     return {
         "checkpoints": {f: sha((Path(run_dir) / f).read_bytes()) for f in ("rqvae.pt", "prior.pt")},
-        "code": {m: sha(Path(sys.modules[m].__file__).read_bytes()) for m in AGENT_MODULES},
+        "code": {m: sha(Path(__file__).with_name(f"{m}.py").read_bytes()) for m in AGENT_MODULES},
     }
 
 

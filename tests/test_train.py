@@ -175,6 +175,8 @@ def test_an_evaluation_is_redone_when_a_checkpoint_or_the_agent_code_changes(
     capsys.readouterr()
     evaluate.evaluate(run, settings)  # train.main evaluated it already
     assert "reusing the identical evaluation" in capsys.readouterr().out
+    r = cli("evaluate.py", "--checkpoint", str(run))  # also as a script (evaluate is __main__)
+    assert r.returncode == 0 and "reusing the identical evaluation" in r.stdout, r.stderr
 
     real = evaluate.provenance  # a planner module edited: same checkpoints, other source
 
