@@ -408,10 +408,11 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
     pr_ck = load_stage(run / "prior.pt", device, finished=True)
     for f, ck, want in (("rqvae.pt", rq_ck, "an RQ-VAE (stage 1)"),
                         ("prior.pt", pr_ck, "a prior (stage 2)")):  # fmt: skip
-        if stage_of(ck) != want:
+        holds = stage_of(ck)
+        if holds != want:
             raise ValueError(
-                f"{run / f} holds {stage_of(ck)} checkpoint, not {want} one; copy the run's "
-                "own file back or retrain"
+                f"{run / f} holds {holds} checkpoint, not {want} one; copy the run's own file "
+                "back or retrain"
             )
         made_for = ck.get("train_config", {}).get("env", cfg.env)
         if made_for != cfg.env:

@@ -42,7 +42,8 @@ class TokenLayout:
     """Where the fields of a macro token ``x = [G, G^(L), o, m]`` sit (Sec. 2), the one
     builder and reader of tokens: training chunks (``TokenTable``), the agent's context
     (``evaluate.context_tokens``), the decoder's outputs (``RQVAE.fields``) and the benches.
-    Works on numpy arrays and torch tensors alike; leading shapes are free (``...``)."""
+    ``build`` makes numpy tokens, ``fields`` reads numpy arrays and torch tensors alike;
+    leading shapes are free (``...``)."""
 
     obs_dim: int
     act_dim: int
@@ -65,12 +66,11 @@ class TokenLayout:
         """F = 2 + obs_dim + L * act_dim."""
         return OBS_START + self.obs_dim + self.L * self.act_dim
 
-    def build(self, G, GL, obs, act, out=None):
-        """Tokens ``(..., F)`` from G, G^(L) ``(...)``, obs ``(..., obs_dim)`` and the L
-        actions ``(..., L, act_dim)`` or flattened ``(..., L * act_dim)``; numpy float32
-        unless ``out`` (an array or tensor of that shape) is given to fill."""
-        if out is None:
-            out = np.empty((*np.shape(obs)[:-1], self.size), np.float32)
+    def build(self, G, GL, obs, act) -> np.ndarray:
+        """Tokens ``(..., F)`` float32 from G, G^(L) ``(...)`` (or scalars), obs ``(...,
+        obs_dim)`` and the L actions ``(..., L, act_dim)`` or flattened ``(..., L *
+        act_dim)``, numpy arrays."""
+        out = np.empty((*np.shape(obs)[:-1], self.size), np.float32)
         out[..., self.G] = G
         out[..., self.GL] = GL
         out[..., self.obs] = obs

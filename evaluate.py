@@ -122,7 +122,7 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     pad = np.broadcast_to(starts < 0, GL.shape).copy()
     tokens[pad] = 0.0
     tokens[..., layout.G] = 0.0
-    return tokens.astype(np.float32), pad
+    return tokens, pad
 
 
 @dataclass

@@ -347,29 +347,31 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     pr = prior.build(cfg.prior, norm.mean[o], norm.std[o]).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
     std_o = torch.as_tensor(norm.std[o], device=device)
-    val_codes = rq.encode(*to(val_chunk)[:2])
-    # every chunk's codes encoded once (at the first step, not at all if already trained)
-    # when the stage draws at least twice as many chunks as there are; else per batch
-    table = [] if cfg.stage2.steps * cfg.stage2.batch_size >= 2 * len(sampler) else None
+    val_tokens, val_pad, val_valid = to(val_chunk)
+    val_codes = rq.encode(val_tokens, val_pad)
+    # every chunk's codes encoded once when the stage draws at least twice as many chunks as
+    # there are (built at the first step, never if the stage is already trained); else the
+    # encoder runs on each batch
+    use_table = cfg.stage2.steps * cfg.stage2.batch_size >= 2 * len(sampler)
+    table = {}
 
-    def prior_batch(ch, codes, net=pr):
-        tokens, pad, valid = to(ch)
+    def prior_batch(tokens, pad, valid, codes, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
         return prior.loss(net, codes, pad, obs, valid & ~pad)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)
-        ch = sampler.chunk_of(idx)
-        if table is None:
-            codes = rq.encode(ch.tokens.to(device), ch.pad.to(device))
+        tokens, pad, valid = to(sampler.chunk_of(idx))
+        if not use_table:
+            codes = rq.encode(tokens, pad)
         else:
-            if not table:
-                table.append(encode_all(rq, sampler, device, show=ranks.main))
-            codes = table[0][idx].to(device).long()
-        out = prior_batch(ch, codes, net)
+            if "codes" not in table:
+                table["codes"] = encode_all(rq, sampler, device, show=ranks.main)
+            codes = table["codes"][idx].to(device).long()
+        out = prior_batch(tokens, pad, valid, codes, net)
         return out["nll"], out
 
-    pr_val = lambda: prior_batch(val_chunk, val_codes)
+    pr_val = lambda: prior_batch(val_tokens, val_pad, val_valid, val_codes)
     saved_pr = {**saved, "rqvae_file": str(run / "rqvae.pt")}  # the stage-1 file it used
     train_stage(job, "prior", pr, pr_step, pr_val, cfg.stage2, saved_pr)
     if logger:

@@ -54,7 +54,7 @@ def matmul_gflops(repeats: int = 200) -> float:
     return 2 * 2048 * 128 * 384 * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def run_fit(train, config, cfg, episodes, steps, wrap=None):
+def run_fit(train, cfg, episodes, steps, wrap=None):
     """``train.fit`` with ``steps`` per stage in a temporary run folder; ``wrap(name)``
     gives a context manager to run each stage in. -> {stage: seconds}."""
     seconds, real_stage = {}, train.train_stage
@@ -95,7 +95,7 @@ def main(args: ThroughputConfig):
         return cfg
 
     # FLOPs per step: a 10-step minus a 5-step run, per stage
-    flops = {}
+    totals = {}
     for n in (5, 10):
         counters = {}
 
@@ -103,15 +103,12 @@ def main(args: ThroughputConfig):
             counters[name] = FlopCounterMode(display=False)
             return counters[name]
 
-        run_fit(train, config, fresh(), episodes, n, wrap)
-        for name, fc in counters.items():
-            flops[name] = (
-                fc.get_total_flops() - flops.get(name, 0) if n == 10 else fc.get_total_flops()
-            )
-    flops = {k: v / 5 for k, v in flops.items()}
+        run_fit(train, fresh(), episodes, n, wrap)
+        totals[n] = {name: fc.get_total_flops() for name, fc in counters.items()}
+    flops = {k: (totals[10][k] - totals[5][k]) / 5 for k in totals[10]}
 
     mm = matmul_gflops()
-    seconds = run_fit(train, config, fresh(), episodes, args.steps)
+    seconds = run_fit(train, fresh(), episodes, args.steps)
     mm = (mm + matmul_gflops()) / 2
     full = fresh()
     rows = {}
@@ -149,13 +146,13 @@ def main(args: ThroughputConfig):
             f"{r['projected_stage_min']:.1f} ({r['preset_steps']} steps) |"
         )
     if args.profile:
-        result["profile"] = profile(train, config, fresh, episodes)
+        result["profile"] = profile(train, fresh, episodes)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
 
 
-def profile(train, config, fresh, episodes, steps: int = 20, top: int = 12) -> dict:
+def profile(train, fresh, episodes, steps: int = 20, top: int = 12) -> dict:
     """The top operators by self CPU time over ``steps`` steps of each stage."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
@@ -166,7 +163,7 @@ def profile(train, config, fresh, episodes, steps: int = 20, top: int = 12) -> d
         profs[name] = torch_profile(activities=[ProfilerActivity.CPU])
         return profs[name]
 
-    run_fit(train, config, fresh(), episodes, steps, wrap)
+    run_fit(train, fresh(), episodes, steps, wrap)
     out = {}
     for name, p in profs.items():
         events = sorted(p.key_averages(), key=lambda e: -e.self_cpu_time_total)
