@@ -50,6 +50,9 @@ class StageConfig:
     weight_decay: float = 0.01
     """AdamW decay of the linear layers' weight matrices (nothing else is decayed)."""
     grad_clip: float = 1.0
+    ema: float = 0.0
+    """Polyak averaging: decay of an exponential moving average of the weights, which
+    evaluation uses (0 = the last weights; e.g. 0.999 averages about the last 1000 steps)."""
 
 
 @dataclass
@@ -398,6 +401,12 @@ def stage_of(ck: dict) -> str:
     return "an unknown"
 
 
+def evaluated_weights(ck: dict) -> dict:
+    """The weights a stage checkpoint is evaluated with: the Polyak average when the stage
+    kept one (``StageConfig.ema``), else the last."""
+    return ck.get("average") or ck["model"]
+
+
 def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
     run = Path(run_dir)
     for f in ("config.json", "rqvae.pt", "prior.pt"):
@@ -420,17 +429,22 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
                 f"{run / f} was trained on {made_for}, but {run / 'config.json'} says "
                 f"{cfg.env}: the folder mixes the files of two runs"
             )
-    rq = rqvae.RQVAE.from_checkpoint(rq_ck["model"], cfg.rqvae).to(device)
-    pr = prior.load(pr_ck["model"], cfg.prior).to(device)
+    rq = rqvae.RQVAE.from_checkpoint(evaluated_weights(rq_ck), cfg.rqvae).to(device)
+    pr = prior.load(evaluated_weights(pr_ck), cfg.prior).to(device)
     norm = data.Normalizer.from_state_dict(rq_ck["normalizer"])
     return Run(run, prior.planner_model(rq, pr), norm, cfg)
 
 
-def export_run(run_dir: str | Path, out: str | Path) -> Path:
+def export_run(run_dir: str | Path, out: str | Path, weights: str = "average") -> Path:
     """A finished run as a small folder to ship (e.g. ``checkpoints/hopper-medium``): its
     ``config.json`` (machine-specific settings reset to the defaults) and both checkpoints
     without the optimizer and RNG states, which only resuming needs. ``load_run`` and
-    ``evaluate.py --checkpoint`` read it like any run."""
+    ``evaluate.py --checkpoint`` read it like any run. ``weights="last"`` drops the prior's
+    Polyak average (``stage2.ema``), so that the copy plans with the prior's last weights:
+    evaluated with ``--against`` it pairs the two on the same episodes. (Stage 1 stays as
+    trained: the prior learned the codes of its evaluated weights.)"""
+    if weights not in ("average", "last"):
+        raise ValueError(f"weights={weights!r}: choose average or last")
     run, out = Path(run_dir), Path(out)
     cfg = load_config(run)
     base = TrainConfig()
@@ -438,7 +452,9 @@ def export_run(run_dir: str | Path, out: str | Path) -> Path:
                               data_dir=base.data_dir, run_dir=base.run_dir)  # fmt: skip
     for f in ("rqvae.pt", "prior.pt"):
         ck = load_stage(run / f, finished=True)
-        keep = {k: v for k, v in ck.items() if k not in ("optimizer", "rng")}
+        last = weights == "last" and f == "prior.pt"
+        drop = ("optimizer", "rng") + (("average",) if last else ())
+        keep = {k: v for k, v in ck.items() if k not in drop}
         if "rqvae_file" in keep:  # the stage-1 file stage 2 was trained on: the copy beside it
             keep["rqvae_file"] = str(out / "rqvae.pt")
         data.atomic_save({**keep, "train_config": asdict(cfg)}, out / f)

@@ -244,7 +244,14 @@ def apply_overrides(cfg: mcts.PlannerConfig, text: str) -> mcts.PlannerConfig:
         if key in ("macro_len", "gamma"):
             raise ValueError(f"--compare {key}=...: {key} comes from the checkpoint")
         kind = type(getattr(cfg, key))
-        changes[key] = tuple(float(v) for v in value.split("/")) if kind is tuple else kind(value)
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--compare {key}={value}: write {key}=true or {key}=false")
+            changes[key] = value.lower() in ("true", "1")
+        elif kind is tuple:
+            changes[key] = tuple(float(v) for v in value.split("/"))
+        else:
+            changes[key] = kind(value)
     return dataclasses.replace(cfg, **changes)
 
 

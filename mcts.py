@@ -60,6 +60,9 @@ class PlannerConfig:
     no next-token value) | blind (the full scores shuffled among each node's candidates
     before keep and backup: an ablation that leaves the tree's shape, prior and visit
     machinery intact but removes what the value says)."""
+    root_greedy: bool = False
+    """Put the prior's greedy stack (what H = 0 plays) among the root's candidates, in place
+    of the first sample, so that the search always weighs it (it is kept if it scores)."""
 
 
 VALUE_MODES = ("full", "gl-only", "blind")
@@ -197,12 +200,14 @@ def expand_level(
     n_complete,
     generators,
     shuffle_generators=None,
+    greedy_first: bool = False,
 ):
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``.
     Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
-    per root, for ``value=blind`` only). Returns per kept child slot
+    per root, for ``value=blind`` only; ``greedy_first``: the greedy stack replaces each
+    node's first sample, ``root_greedy``). Returns per kept child slot
     ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
     children's obs, ctx, pad.
     """
@@ -214,6 +219,10 @@ def expand_level(
     # 1. S candidate stacks per node (Alg. step 1: M x J at the root, B below)
     u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
     stacks, logit = model.sample(node, n_coarse, n_complete, u, xi, rho)  # (P, S, D), (P, S)
+    if greedy_first:
+        # NOTE(deviation): root_greedy is not in the paper (off by default)
+        g, g_logit = model.sample(node, 1, 1, torch.zeros(P, 1, D, device=dev), 0.0, 1)
+        stacks, logit = torch.cat([g, stacks[:, 1:]], 1), torch.cat([g_logit, logit[:, 1:]], 1)
     ok = first_occurrence(stacks) & parent_ok.reshape(P, 1).to(dev)  # duplicates merged
     # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
     u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
@@ -292,7 +301,8 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
         shuffle = [torch.Generator().manual_seed(g.initial_seed() + 1) for g in generators]
     for h in range(1, cfg.tree_depth + 1):
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
-        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle)
+        greedy = h == 1 and cfg.root_greedy
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy)
         levels.append(lv)
         o, cx, pd, ok = lv["obs"], lv["ctx"], lv["pad"], torch.from_numpy(lv["valid"])
     # flatten the levels: root, level 1, level 2, ...

@@ -94,6 +94,26 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     ]
 
 
+def trained_params(model: torch.nn.Module):
+    return [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+
+
+def polyak_update(avg: dict, model: torch.nn.Module, decay: float, step: int) -> None:
+    """One step of an exponential moving average of the trained parameters (Polyak
+    averaging), with the decay warmed up as min(decay, (1 + t) / (10 + t)) so that the first
+    steps' weights do not linger in it."""
+    d = min(decay, (1 + step) / (10 + step))
+    with torch.no_grad():
+        for n, p in trained_params(model):
+            avg[n].lerp_(p, 1 - d)
+
+
+def averaged_state(model: torch.nn.Module, avg: dict) -> dict:
+    """The model's state dict with the averaged parameters (buffers, e.g. the RQ-VAE's EMA
+    codebook, are the model's own)."""
+    return {k: avg.get(k, v).clone() for k, v in model.state_dict().items()}
+
+
 class Logger:
     def __init__(self, run: Path):
         from torch.utils.tensorboard import SummaryWriter
@@ -147,12 +167,16 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
     rng, gen = stage_rngs(cfg.seed, name, ranks.rank)
     step = 0
     say = print if ranks.main else (lambda *a, **k: None)
+    avg = None
     if path.is_file():
         ck = config.load_stage(path, device)
-        model.load_state_dict(ck["model"]["model"])
         if ck.get("done"):
+            model.load_state_dict(config.evaluated_weights(ck)["model"])
             say(f"{name}: already trained ({ck['step']} steps), skipping")
             return
+        model.load_state_dict(ck["model"]["model"])
+        if s.ema:
+            avg = {n: ck["average"]["model"][n] for n, _ in trained_params(model)}
         opt.load_state_dict(ck["optimizer"])
         states = ck["rng"]
         if len(states) != ranks.world:
@@ -172,8 +196,13 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
             model, device_ids=ids, forward_sync_buffers=False
         )
 
+    if s.ema and avg is None:
+        avg = {n: p.detach().clone() for n, p in trained_params(model)}
+
     def save(done: bool, **more):
         states = ranks.gather(config.rng_state(rng, gen))  # a collective: every rank calls it
+        if avg is not None:  # the averaged weights beside the last ones (resume needs both)
+            more["average"] = {**model.checkpoint(), "model": averaged_state(model, avg)}
         if ranks.main:
             config.save_stage(path, model, opt, step, done, cfg, states, **saved, **more)
 
@@ -188,6 +217,8 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
         loss.backward()
         logs["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, s.grad_clip)
         opt.step()
+        if avg is not None:
+            polyak_update(avg, model, s.ema, step)
         step += 1
         bar.update()
         if ranks.main and (step % cfg.log_every == 0 or step == s.steps):
@@ -227,6 +258,8 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
     if len(set(prints)) > 1:
         raise RuntimeError(f"{name}: the ranks' parameters or codebooks diverged: {prints}")
     save(True, fingerprints=prints)
+    if avg is not None:  # what evaluation (and stage 2, after stage 1) uses
+        model.load_state_dict(averaged_state(model, avg))
 
 
 # --------------------------------------------------------------------------- torchrun

@@ -1,6 +1,8 @@
 import numpy as np
+import pytest
 import torch
 
+import evaluate
 import mcts
 from synthetic import tiny_latent_model
 
@@ -287,3 +289,24 @@ def test_value_blind_shuffles_scores_among_a_nodes_own_candidates():
     assert np.array_equal(model.calls[0], model.calls[1])
     kept = lambda t: sorted(t.stack[0, t.valid[0], 0].tolist())
     assert kept(full) != kept(blind)  # full keeps the top scores; blind keeps others too
+
+
+def test_root_greedy_puts_the_greedy_stack_among_the_root_candidates():
+    value = np.random.default_rng(3).normal(size=997)
+    value[0] = 10.0  # the greedy code (0 for Fake) scores best: it must be kept, ranked first
+    obs, ctx, pad = roots(3)
+    plain_model, model = Fake(value), Fake(value)
+    plain = mcts.build_tree(plain_model, obs, ctx, pad, cfg(), gens([0, 1, 2]))
+    tree = mcts.build_tree(model, obs, ctx, pad, cfg(root_greedy=True), gens([0, 1, 2]))
+    first = lambda t: t.stack[:, t.level == 1, 0]
+    assert (first(tree)[:, 0] == 0).all() and not (first(plain) == 0).any()
+    # the sampled candidates are the same draws as without it
+    assert torch.equal(model.calls[0], plain_model.calls[0])
+
+
+def test_compare_reads_booleans():
+    base = mcts.PlannerConfig()
+    assert evaluate.apply_overrides(base, "root_greedy=true").root_greedy
+    assert not evaluate.apply_overrides(base, "root_greedy=False").root_greedy
+    with pytest.raises(ValueError, match="root_greedy=true or root_greedy=false"):
+        evaluate.apply_overrides(base, "root_greedy=yes")

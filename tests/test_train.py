@@ -58,7 +58,8 @@ def test_seeded_runs_are_reproducible(tiny_data, tmp_path):
 
 
 def test_resume_continues_a_killed_run(tiny_data, tmp_path, monkeypatch):
-    full = train.main(train.parse(tiny_args(tiny_data, tmp_path / "full", "--skip-eval")))[0]
+    ema = ("--stage2.ema", "0.8")  # the Polyak average must resume too
+    full = train.main(train.parse(tiny_args(tiny_data, tmp_path / "full", "--skip-eval", *ema)))[0]
     calls = {"n": 0}
     real_nll = train.prior.prior_nll
 
@@ -70,7 +71,7 @@ def test_resume_continues_a_killed_run(tiny_data, tmp_path, monkeypatch):
 
     monkeypatch.setattr(train.prior, "prior_nll", dies_at_step_20)
     with pytest.raises(KeyboardInterrupt):
-        train.main(train.parse(tiny_args(tiny_data, tmp_path / "cut", "--skip-eval")))
+        train.main(train.parse(tiny_args(tiny_data, tmp_path / "cut", "--skip-eval", *ema)))
     monkeypatch.setattr(train.prior, "prior_nll", real_nll)
     cut = next((tmp_path / "cut").iterdir())
     ck = torch.load(cut / "prior.pt", weights_only=True)
@@ -78,11 +79,43 @@ def test_resume_continues_a_killed_run(tiny_data, tmp_path, monkeypatch):
     train.main(train.parse(["--resume", str(cut), "--skip-eval"]))
     ck = torch.load(cut / "prior.pt", weights_only=True)
     assert ck["done"] and ck["step"] == 30
-    ref = torch.load(full / "prior.pt", weights_only=True)["model"]["model"]
-    for k, v in ck["model"]["model"].items():  # the same weights as the uninterrupted run
-        torch.testing.assert_close(v, ref[k])
+    ref = torch.load(full / "prior.pt", weights_only=True)
+    for w in ("model", "average"):  # the same weights as the uninterrupted run
+        for k, v in ck[w]["model"].items():
+            torch.testing.assert_close(v, ref[w]["model"][k])
     with pytest.raises(ValueError, match="other rqvae"):
         train.parse(["--resume", str(cut), "--rqvae.depth", "2"])
+
+
+def test_polyak_average_is_the_warmed_up_moving_average():
+    model = torch.nn.Linear(2, 1)
+    avg = {n: p.detach().clone() for n, p in model.named_parameters()}
+    want = model.weight.detach().clone()
+    for t in range(30):
+        with torch.no_grad():
+            model.weight.add_(1.0)
+        train.polyak_update(avg, model, 0.9, t)
+        d = min(0.9, (1 + t) / (10 + t))
+        want = d * want + (1 - d) * model.weight.detach()
+    torch.testing.assert_close(avg["weight"], want)
+    state = train.averaged_state(model, avg)
+    assert torch.equal(state["weight"], avg["weight"]) and set(state) == {"weight", "bias"}
+
+
+def test_an_averaged_prior_is_what_evaluation_plans_with(tiny_data, tmp_path):
+    args = tiny_args(tiny_data, tmp_path, "--skip-eval", "--stage2.ema", "0.8")
+    run = train.main(train.parse(args))[0]
+    ck = torch.load(run / "prior.pt", weights_only=True)
+    loaded = config.load_run(run).model.prior.state_dict()
+    last = config.load_run(config.export_run(run, tmp_path / "last", "last")).model.prior
+    differs = False
+    for k, v in loaded.items():
+        torch.testing.assert_close(v, ck["average"]["model"][k])
+        torch.testing.assert_close(last.state_dict()[k], ck["model"]["model"][k])
+        differs |= not torch.equal(v, ck["model"]["model"][k])
+    assert differs  # the average is not the last weights
+    with pytest.raises(ValueError, match="choose average or last"):
+        config.export_run(run, tmp_path / "x", "mean")
 
 
 def cli(*args, cwd=ROOT):
