@@ -149,8 +149,10 @@ class Job:
 
 def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, saved: dict) -> None:
     """The loop shared by both stages: AdamW, schedule, clipping, logs, validation,
-    periodic atomic checkpoints with every rank's RNG state (and ``saved``, e.g. the
-    normalizer), resume from ``run/{name}.pt``.
+    periodic atomic checkpoints with every rank's RNG state, the stage's wall time so far
+    (``seconds``, summed over resumes) and ``saved`` (e.g. the normalizer), resume from
+    ``run/{name}.pt``. With ``s.ema`` the checkpoint also holds the Polyak average of the
+    weights (``average``), which evaluation uses (``config.evaluated_weights``).
 
     Under torchrun the model is wrapped in DistributedDataParallel (gradients averaged over
     ranks; ``step_fn(net, ...)`` gets the wrapper), each rank draws its own batches, and only
@@ -167,7 +169,7 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
     rng, gen = stage_rngs(cfg.seed, name, ranks.rank)
     step = 0
     say = print if ranks.main else (lambda *a, **k: None)
-    avg = None
+    avg, seconds = None, 0.0  # seconds: training time of earlier sessions (resume)
     if path.is_file():
         ck = config.load_stage(path, device)
         if ck.get("done"):
@@ -187,7 +189,7 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
         rng.bit_generator.state = states[ranks.rank]["numpy"]
         gen.set_state(states[ranks.rank]["generator"])
         torch.set_rng_state(states[ranks.rank]["torch"])
-        step = ck["step"]
+        step, seconds = ck["step"], ck.get("seconds", 0.0)
         say(f"{name}: resuming at step {step}")
     net = model
     if ranks.world > 1:  # params and buffers start as rank 0's; codebook sync: rqvae.py
@@ -203,6 +205,7 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
         states = ranks.gather(config.rng_state(rng, gen))  # a collective: every rank calls it
         if avg is not None:  # the averaged weights beside the last ones (resume needs both)
             more["average"] = {**model.checkpoint(), "model": averaged_state(model, avg)}
+        more["seconds"] = seconds + time.time() - t0  # wall time of the stage so far
         if ranks.main:
             config.save_stage(path, model, opt, step, done, cfg, states, **saved, **more)
 

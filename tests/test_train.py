@@ -44,6 +44,7 @@ def test_pipeline_trains_plans_and_reports(tiny_data, tmp_path):
     assert set(res["settings"]["default"]["per_regime"]) == {"0.0", "7.5"}
     ck = torch.load(run / "prior.pt", weights_only=True)
     assert ck["done"] and ck["rqvae_file"].endswith("rqvae.pt") and "versions" in ck
+    assert ck["seconds"] > 0  # the stage's training time, for bench/compute_curve.py
     assert list(run.glob("events.out.tfevents*"))  # TensorBoard logs
 
 
