@@ -332,8 +332,8 @@ class ClonedPolicy(nn.Module):
 
 def fit_clone(demos: list[data.Episode], steps: int, seed: int) -> ClonedPolicy:
     """``ClonedPolicy`` fitted to the (observation, action) pairs of ``demos``."""
-    obs = torch.as_tensor(np.concatenate([e.observations[:-1] for e in demos]))
-    act = torch.as_tensor(np.concatenate([e.actions for e in demos]))
+    obs = torch.as_tensor(np.concatenate([e.observations[:-1] for e in demos]), dtype=torch.float32)
+    act = torch.as_tensor(np.concatenate([e.actions for e in demos]), dtype=torch.float32)
     torch.manual_seed(seed)
     pi = ClonedPolicy(obs.shape[1], act.shape[1])
     pi.obs_mean.copy_(obs.mean(0))

@@ -31,6 +31,7 @@ import torch
 import tyro
 from tqdm import tqdm
 
+import collect
 import config
 import data
 import envs
@@ -46,7 +47,8 @@ class EvalConfig:
     planner: config.PlannerFlags = field(default_factory=config.PlannerFlags)
     """Planner settings (defaults: those the run was trained with)."""
     compare: tuple[str, ...] = ()
-    """Planner settings to run side by side on the same episodes, e.g. tree_depth=0."""
+    """Planner settings to run side by side on the same episodes, e.g. tree_depth=0; ``bc``
+    is the memoryless reference (a behaviour clone of the run's own data, ``BC``)."""
     against: str = ""
     """Another run (e.g. a --context-len 1 model): evaluated on the same episodes with its own
     planner and the same --compare settings, with the paired difference per setting."""
@@ -209,6 +211,87 @@ def run_episodes(
             "decision_seconds": times, "frames": frames}  # fmt: skip
 
 
+# --------------------------------------------------------------------------- memoryless reference
+
+BC = "bc"
+"""The ``--compare`` label of the memoryless reference: a behaviour clone of the run's own
+training data (masked where the run is POMDP) acting on the current observation alone, on
+the same episodes. What "the agent used its history / planned past its data" is measured
+against."""
+BC_STEPS = 20_000
+"""Optimizer steps (batch 256, Adam 1e-3) of the clone: a few passes over 1M transitions."""
+
+
+def policy_episodes(name, regimes, seeds, act, max_steps: int = 0, pomdp: bool = False) -> dict:
+    """Episodes of a memoryless policy acting every step, ``act(obs (R, obs_dim)) ->
+    actions (R, act_dim)`` (observations masked with ``pomdp``), one per (regime, seed)
+    slot as in ``run_episodes``. -> returns, lengths, falls, success ``(R,)``."""
+    batch = envs.EnvBatch(name, regimes, pomdp)
+    obs = batch.reset(seeds)
+    returns, length = np.zeros(batch.num), np.zeros(batch.num, dtype=int)
+    fell = np.zeros(batch.num, dtype=bool)
+    for _ in range(max_steps or envs.get_spec(name).max_steps):
+        running = ~batch.done
+        obs, reward, term, _ = batch.step(np.clip(act(obs), -1.0, 1.0))
+        returns += np.where(running, reward, 0.0)
+        length += running
+        fell |= term
+        if batch.done.all():
+            break
+    batch.close()
+    return {"returns": returns, "lengths": length, "falls": fell, "success": batch.success.copy()}
+
+
+def memoryless_clone(run_dir, steps: int = 0) -> tuple[collect.ClonedPolicy, str]:
+    """The run's behaviour clone (``collect.fit_clone``: an MLP fitted by MSE to the
+    (observation, action) pairs of the run's training episodes, POMDP-masked as the run is)
+    and the SHA-256 of its file. Kept in ``<run>/bc.pt``; refitted when the run's data,
+    seed, ``steps`` (0 = ``BC_STEPS``) or ``collect.py`` changed."""
+    run, steps = Path(run_dir), steps or BC_STEPS
+    cfg = config.load_config(run)
+    sha = lambda b: hashlib.sha256(b).hexdigest()
+    want = {"dataset": cfg.dataset, "data_size": cfg.data_size, "pomdp": cfg.pomdp,
+            "seed": cfg.seed, "val_frac": cfg.val_frac, "steps": steps,
+            "code": sha(Path(collect.__file__).read_bytes())}  # fmt: skip
+    f = run / "bc.pt"
+    ck = torch.load(f, weights_only=True) if f.is_file() else {}
+    if ck.get("key") != want:
+        print(f"fitting the memoryless clone of {run} ({steps} steps) into {f}")
+        train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
+        pi = collect.fit_clone(train_eps, steps, cfg.seed)
+        ck = {"key": want, "sizes": [pi.obs_mean.numel(), pi.std.numel()],
+              "model": pi.state_dict()}  # fmt: skip
+        data.atomic_save(ck, f)
+    pi = collect.ClonedPolicy(*ck["sizes"])
+    pi.load_state_dict(ck["model"])
+    return pi.eval(), sha(f.read_bytes())
+
+
+def evaluate_clone(run: config.Run, slots, seeds, settings: EvalSettings, key, prov) -> dict:
+    """The ``bc`` column: the clone's mean action on the episodes ``slots`` / ``seeds``,
+    reused when the clone, the episodes and the code are the same."""
+    pi, sha = memoryless_clone(run.path)
+    record = {"policy": BC, "clone": sha}
+    done, stale = cached_result(run.path, key, record, prov)
+    if done is not None:
+        print(f"[{BC}] reusing the identical evaluation in {done.pop('file')}")
+        return done
+    if stale:
+        print(f"[{BC}] {stale}; evaluating again")
+    t0 = time.time()
+    act = lambda obs: pi(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+    with torch.no_grad():
+        ep = policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, run.cfg.pomdp)
+    res = summarize(run.cfg.env, slots, ep["returns"])
+    res.update(planner=record, provenance=prov, wall_seconds=time.time() - t0,
+               returns=ep["returns"].tolist(), lengths=ep["lengths"].tolist(),
+               falls=ep["falls"].tolist(), mean_length=float(ep["lengths"].mean()),
+               fall_rate=float(ep["falls"].mean()),
+               success_rate=float(ep["success"].mean()))  # fmt: skip
+    print(f"[{BC}] mean normalized score {res['mean']:.1f} (the memoryless clone)")
+    return res
+
+
 def standard_error(x) -> float:
     """Standard error of the mean of ``x`` (0 for a single value)."""
     x = np.asarray(x, dtype=np.float64).ravel()
@@ -281,8 +364,11 @@ def evaluate(
                "episodes_key": key, "settings": {}}  # fmt: skip
     prov = provenance(run_dir)
     for label in labels:
+        if label == BC:
+            results["settings"][label] = evaluate_clone(run, slots, seeds, settings, key, prov)
+            continue
         pcfg = base if label == "default" else apply_overrides(base, label)
-        done, stale = cached_result(run_dir, key, pcfg, prov)
+        done, stale = cached_result(run_dir, key, dataclasses.asdict(pcfg), prov)
         if done is not None:
             print(
                 f"[{label}] reusing the identical evaluation in {done.pop('file')} (same "
@@ -453,12 +539,13 @@ def provenance_change(old: dict | None, new: dict) -> str:
     return ", ".join(changed) + " changed since" if changed else ""
 
 
-def cached_result(run_dir, key: dict, planner: mcts.PlannerConfig, prov: dict):
-    """An earlier evaluation of this run with the same episodes, planner, checkpoints and
-    code, if any: the agent is deterministic given its seeds, so a rerun would give the same
-    numbers. -> (its setting's result with its ``file``, or None; why a match on episodes and
-    planner was not reused, or "")."""
-    want = json.loads(json.dumps(dataclasses.asdict(planner)))
+def cached_result(run_dir, key: dict, planner: dict, prov: dict):
+    """An earlier evaluation of this run with the same episodes, planner (its settings as a
+    dict, or the memoryless clone's record), checkpoints and code, if any: the agent is
+    deterministic given its seeds, so a rerun would give the same numbers. -> (its setting's
+    result with its ``file``, or None; why a match on episodes and planner was not reused,
+    or "")."""
+    want = json.loads(json.dumps(planner))
     stale = ""
     for f in sorted((Path(run_dir) / "eval").rglob("results.json")):
         old = json.loads(f.read_text())

@@ -7,7 +7,8 @@
 
 A cell is one ``train.py`` run per training seed (``--preset``, cpu by default) and one
 paired evaluation of it (``evaluate.evaluate`` with ``compare``): I-TAP with the run's own
-planner, its H = 0 ablation and, on Adroit, one prior sample without search, all on the same
+planner, its H = 0 ablation, the memoryless behaviour clone of the run's own data (the
+``bc`` column, ``evaluate.BC``) and, on Adroit, one prior sample without search, all on the same
 episodes (same env seeds, same planner seeds); on Adroit also the DAPG expert that made the
 data (its mean action, full observations) on those episodes, the reference an imitation
 should reach. MuJoCo runs are evaluated once on the training *and* held-out regimes, so
@@ -214,12 +215,12 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
     scores, success, slots, seeds = {}, {}, None, None
     for run in runs:
         # I-TAP (the run's own search depth), H = 0, and on Adroit one sample without search
-        labels = [f"tree_depth={config.load_config(run).planner.tree_depth}", "tree_depth=0"]
-        labels += [ONE_SAMPLE] if cell.env in envs.ADROIT else []
+        labels = [f"tree_depth={config.load_config(run).planner.tree_depth}", "tree_depth=0",
+                  evaluate.BC] + ([ONE_SAMPLE] if cell.env in envs.ADROIT else [])  # fmt: skip
         sub = "tables" + (f"/seed{cfg.eval_seed}" if cfg.eval_seed else "")
         res = evaluate.evaluate(run, settings, None, labels, Path(run) / "eval" / sub)
         slots, seeds = np.array(res["slots"]), res["episodes_key"]["seeds"]
-        for label, column in zip(labels, ["I-TAP", "H = 0", "one sample"]):
+        for label, column in zip(labels, ["I-TAP", "H = 0", "BC", "one sample"]):
             r = res["settings"][label]
             scores.setdefault(column, []).append(envs.normalized_score(cell.env, r["returns"]))
             success.setdefault(column, []).append(r.get("success_rate", float("nan")))
@@ -296,7 +297,7 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
     for label, s in ev["scores"].items():
         row[label] = mean_se(s[:, m])
         row[f"{label} seed means"] = s[:, m].mean(1).tolist()
-    for ref in ("H = 0", "expert"):  # paired differences; expert on Adroit only
+    for ref in ("H = 0", "BC", "expert"):  # paired differences; expert on Adroit only
         if ref in ev["scores"]:
             diff = ev["scores"]["I-TAP"][:, m] - ev["scores"][ref][:, m]
             row[f"I-TAP - {ref}"] = mean_se(diff)
@@ -311,8 +312,8 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
 
 def markdown(rows: list[dict], adroit: bool) -> str:
     pm = lambda v: f"{v[0]:.1f} ± {v[1]:.1f}"
-    cols = ["I-TAP", "H = 0"] + (["one sample", "expert", "expert, masked"] if adroit else [])
-    diffs = ["I-TAP - H = 0"] + (["I-TAP - expert"] if adroit else [])
+    cols = ["I-TAP", "H = 0", "BC"] + (["one sample", "expert", "expert, masked"] if adroit else [])
+    diffs = ["I-TAP - H = 0", "I-TAP - BC"] + (["I-TAP - expert"] if adroit else [])
     seeds = rows[0]["seeds"] if rows else 1
     head = [
         "task" if adroit else "dataset",
@@ -327,7 +328,7 @@ def markdown(rows: list[dict], adroit: bool) -> str:
     for r in rows:
         cells_ = [r["env"] if adroit else r["data"], r["data"] if adroit else str(r["regime"])]
         cells_ += [pm(r[c]) if c in r else "—" for c in cols]
-        cells_ += ["+" * (r[d][0] >= 0) + pm(r[d]) for d in diffs]
+        cells_ += ["+" * (r[d][0] >= 0) + pm(r[d]) if d in r else "—" for d in diffs]
         if adroit:
             solved = (r["success"][c] for c in ("I-TAP", "H = 0", "expert"))
             cells_.append(" / ".join(f"{v:.2f}" for v in solved))
@@ -345,6 +346,8 @@ def markdown(rows: list[dict], adroit: bool) -> str:
     note = (f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
             f"({seeds} training seed(s)); the paper's numbers are "
             "its own, for reference (a mean row averages its rows above)")  # fmt: skip
+    note += ("; BC: the memoryless behaviour clone of the run's own (masked) data, on the "
+             "same episodes (evaluate.BC)")  # fmt: skip
     if adroit:
         note += ("; expert: the DAPG policy's mean action on the same episodes, full "
                  "observations (masked: given the POMDP's observations)")  # fmt: skip
@@ -368,6 +371,9 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
             ax.scatter(np.repeat(x + (i - 0.5) * 0.38, per.shape[1]), per.ravel(), s=8, c="k",
                        alpha=0.6, zorder=3, label="seed means" if i else None)  # fmt: skip
     ax.scatter(x, [r["dataset"] for r in rows], marker="_", s=400, c="k", label="dataset", zorder=3)
+    if rows and "BC" in rows[0]:
+        ax.scatter(x, [r["BC"][0] for r in rows], marker="d", c="m", label="BC (memoryless)",
+                   zorder=3)  # fmt: skip
     paper = [float(r["paper"].split(" ")[0]) if r["paper"] else np.nan for r in rows]
     ax.scatter(x, paper, marker="x", c="r", label="paper I-TAP", zorder=3)
     if rows and "expert" in rows[0]:

@@ -14,6 +14,7 @@ import collect
 import config
 import data
 import envs
+import evaluate
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,7 +108,9 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path):
     assert (tmp_path / "data" / data.local_id("pen", "expert", 300) / "stats.json").is_file()
 
 
-def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path):
+def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path,
+                                                                  monkeypatch):
+    monkeypatch.setattr(evaluate, "BC_STEPS", 50)  # the BC column's clone, quickly
     spec = importlib.util.spec_from_file_location("tables", ROOT / "bench/tables.py")
     t = importlib.util.module_from_spec(spec)
     sys.modules["tables"] = t
@@ -118,7 +121,10 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     (row,) = t.main(t.TablesConfig("adroit", **kw))["rows"]
     (run,) = tmp_path.glob("door__expert-pomdp__0__*")
     assert config.load_config(run).pomdp
-    assert set(row) >= {"I-TAP", "H = 0", "one sample", "expert", "success"}
+    assert set(row) >= {"I-TAP", "H = 0", "BC", "I-TAP - BC", "one sample", "expert", "success"}
+    pi, _ = evaluate.memoryless_clone(run)  # the clone learned from the masked data
+    mask = list(envs.get_spec("door").pomdp_mask)
+    assert (pi.obs_mean[mask] == 0).all() and (pi.obs_mean != 0).any()
     assert all(0.0 <= v <= 1.0 for v in row["success"].values())
     # the expert column: the DAPG mean action, full observations, on the evaluation's episodes
     res = json.loads((run / "eval/tables/results.json").read_text())

@@ -83,8 +83,9 @@ def test_value_check_runs(tiny_run, capsys):
     assert "corr(predicted score of the real stack" in capsys.readouterr().out
 
 
-def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
+def test_tables_reuse_runs_and_evaluations(tiny_run, capsys, monkeypatch):
     t = bench("tables")
+    monkeypatch.setattr(t.evaluate, "BC_STEPS", 50)  # the BC column's clone, quickly
     runs, data_dir = tiny_run.parent, tiny_run.parent.parent / "data"
     cfg = dict(env="hopper", datasets=("medium",), preset="tiny", episodes=2, max_steps=6,
                run_dir=str(runs), data_dir=str(data_dir))  # fmt: skip
@@ -111,6 +112,8 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
             m = np.isin(slots, regimes) if row["regime"] == "mean" else slots == row["regime"]
             d = envs.normalized_score("hopper", a[m]) - envs.normalized_score("hopper", b[m])
             assert row["I-TAP - H = 0"][0] == pytest.approx(d.mean())
+            bc = envs.normalized_score("hopper", np.array(res["settings"]["bc"]["returns"])[m])
+            assert row["BC"][0] == pytest.approx(bc.mean())
             assert row["episodes"] == m.sum()
         want = np.mean([float(paper[r].split()[0]) for r in regimes])
         assert [r["paper"] for r in table["rows"]] == [*(paper[r] for r in regimes), f"{want:.2f}"]
@@ -132,8 +135,10 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys):
                      "adroit-pen-cloned"]  # fmt: skip
 
 
-def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp_path, capsys):
+def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp_path, capsys,
+                                                                   monkeypatch):
     t = bench("tables")
+    monkeypatch.setattr(t.evaluate, "BC_STEPS", 50)
     kw = dict(env="hopper", datasets=("medium",), preset="tiny", episodes=1, max_steps=4,
               run_dir=str(tmp_path), data_dir=str(tiny_run.parent.parent / "data"))  # fmt: skip
     cfg = t.TablesConfig("noise", **kw)

@@ -119,6 +119,34 @@ def test_an_averaged_prior_is_what_evaluation_plans_with(tiny_data, tmp_path):
         config.export_run(run, tmp_path / "x", "mean")
 
 
+def test_the_memoryless_clone_column(tiny_data, tmp_path, monkeypatch):
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
+    settings = config.EvalSettings(regimes=("0", "5"), episodes=2, max_steps=20)
+    monkeypatch.setattr(evaluate, "BC_STEPS", 50)
+    res = evaluate.evaluate(run, settings, None, ("tree_depth=0", "bc"))
+    bc = res["settings"]["bc"]
+    assert (run / "bc.pt").is_file() and len(bc["returns"]) == 4
+    assert "bc - tree_depth=0" in res["paired"]
+    # the column is the clone's mean action, every step, on the same episodes
+    pi, _ = evaluate.memoryless_clone(run)
+    _, slots, seeds = evaluate.episode_slots("hopper", settings)
+    act = lambda o: pi(torch.as_tensor(o, dtype=torch.float32)).detach().numpy()
+    np.testing.assert_allclose(
+        bc["returns"], evaluate.policy_episodes("hopper", slots, seeds, act, 20)["returns"]
+    )
+
+    def boom(*a, **k):
+        raise AssertionError("refitted or re-run")
+
+    monkeypatch.setattr(evaluate.collect, "fit_clone", boom)
+    monkeypatch.setattr(evaluate, "policy_episodes", boom)
+    again = evaluate.evaluate(run, settings, None, ("tree_depth=0", "bc"))
+    assert again["settings"]["bc"]["returns"] == bc["returns"]  # reused
+    monkeypatch.setattr(evaluate, "BC_STEPS", 60)  # another clone: fitted again
+    with pytest.raises(AssertionError, match="refitted"):
+        evaluate.evaluate(run, settings, None, ("bc",))
+
+
 def cli(*args, cwd=ROOT):
     return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True)
 
