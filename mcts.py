@@ -60,6 +60,10 @@ class PlannerConfig:
     no next-token value) | blind (the full scores shuffled among each node's candidates
     before keep and backup: an ablation that leaves the tree's shape, prior and visit
     machinery intact but removes what the value says)."""
+    act_depth: int = 0
+    """Decode the executed macro-action from the first ``act_depth`` codes of the chosen
+    stack (0 = all D). The finer residual codes of expert data mostly carry the behaviour's
+    exploration noise (docs/results.md), which a coarser decode leaves out."""
     root_greedy: bool = False
     """Put the prior's greedy stack (what H = 0 plays) among the root's candidates, in place
     of the first sample, so that the search always weighs it (it is kept if it scores)."""
@@ -455,10 +459,12 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> 
     """
     if len(generators) != obs.shape[0]:
         raise ValueError(f"need one generator per root: {len(generators)} for {obs.shape[0]}")
+    # NOTE(deviation): act_depth > 0 (off by default) executes a prefix of the stack
+    act = lambda node, stack: model.macro_action(node, stack[:, : cfg.act_depth or None])
     if cfg.tree_depth == 0:
         node = model.node(obs, ctx, pad)
         stack = model.greedy(node)
-        return Plan(stack, model.macro_action(node, stack), None, None, None)
+        return Plan(stack, act(node, stack), None, None, None)
     tree = search(build_tree(model, obs, ctx, pad, cfg, generators), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
@@ -468,5 +474,5 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> 
     # most visits, ties broken by the higher Q
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
-    actions = model.macro_action(model.node(obs, ctx, pad), stack)
+    actions = act(model.node(obs, ctx, pad), stack)
     return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)

@@ -310,3 +310,17 @@ def test_compare_reads_booleans():
     assert not evaluate.apply_overrides(base, "root_greedy=False").root_greedy
     with pytest.raises(ValueError, match="root_greedy=true or root_greedy=false"):
         evaluate.apply_overrides(base, "root_greedy=yes")
+
+
+def test_act_depth_executes_the_decoded_prefix_of_the_chosen_stack():
+    torch.manual_seed(0)
+    model = tiny_latent_model(obs_dim=5, act_dim=2, macro_len=3, context_len=4, depth=3)
+    obs, ctx = torch.randn(2, 5), torch.randint(model.rq.cfg.codebook_size, (2, 4, 3))
+    pad = torch.zeros(2, 4, dtype=torch.bool)
+    for depth in (0, 2):
+        full = mcts.plan(model, obs, ctx, pad, cfg(tree_depth=depth), gens([0, 1]))
+        coarse = mcts.plan(model, obs, ctx, pad, cfg(tree_depth=depth, act_depth=1), gens([0, 1]))
+        assert torch.equal(coarse.stack, full.stack)  # the same choice, another decode
+        want = model.macro_action(model.node(obs, ctx, pad), full.stack[:, :1])
+        torch.testing.assert_close(coarse.actions, want)
+        assert not torch.allclose(coarse.actions, full.actions)
