@@ -23,7 +23,10 @@ checked (rows 1-3 once per snapshot).
 
 Also the per-field reconstruction error of the RQ-VAE on held-out chunks (the run's own
 validation episodes), in env units and relative to the field's spread in the data: the
-macro-action, G^(L), G and the observation, at the current and the next token.
+macro-action, G^(L), G and the observation, at the current and the next token; and what the
+codes carry of the macro-action: decoded from each depth prefix of its stack and from the
+unquantized latent, against the data's actions and against the behavior's mean action (on
+expert data the finer codes mostly carry the behavior's noise).
 
 Writes ``<run>/eval/oracle/seed<seed>/oracle.{json,md}``.
 """
@@ -45,6 +48,7 @@ import config  # noqa: E402
 import data  # noqa: E402
 import envs  # noqa: E402
 import evaluate  # noqa: E402
+import rqvae  # noqa: E402
 
 
 @dataclass
@@ -182,6 +186,37 @@ def reconstruction(run, episodes, n: int) -> dict:
     return out
 
 
+@torch.no_grad()
+def action_sources(run, episodes, n: int, mean=None) -> dict:
+    """What the codes carry of the current token's macro-action, on held-out chunks: RMSE
+    (env units, per action dimension) of the macro-action decoded from each depth prefix
+    d = 1..D of its code stack and from the unquantized latent z, against the data's actions
+    and (``mean``: the behavior's mean-action function) the first action against the
+    behavior's mean action at that observation. The data's own row is its noise."""
+    cfg, norm, rq = run.cfg, run.norm, run.model.rq
+    _, val = data.split_episodes(episodes, cfg.val_frac, cfg.seed)
+    sampler = data.ChunkSampler(val, cfg.macro_len, cfg.context_len, cfg.gamma, norm,
+                                cfg.absorbing)  # fmt: skip
+    ch = sampler.sample(n, np.random.default_rng(12345))
+    lay, c, A = cfg.rqvae.layout, cfg.context_len, cfg.rqvae.act_dim
+    z = rq.encode_z(ch.tokens, ch.pad)
+    _, partial, _ = rqvae.residual_quantize(z, rq.codebook, cfg.rqvae.depth)
+    m = ch.valid[:, c].numpy()
+    to_env = lambda x: x[:, c, lay.act].numpy()[m] * norm.std[lay.act] + norm.mean[lay.act]
+    act = to_env(ch.tokens)
+    mu = None
+    if mean is not None:
+        obs = ch.tokens[:, c, lay.obs].numpy()[m] * norm.std[lay.obs] + norm.mean[lay.obs]
+        mu = np.clip(mean(obs.astype(np.float64)), -1.0, 1.0)
+    rms = lambda e: float(np.sqrt((e**2).mean()))
+    out = {"the data": {"data": 0.0, "mean": rms(act[:, :A] - mu) if mu is not None else None}}
+    sources = {f"D = {d + 1}": partial[d] for d in range(len(partial))} | {"unquantized z": z}
+    for name, zq in sources.items():
+        a = to_env(rq.decode_z(zq, ch.pad, rq.current_obs(ch.tokens))[0])
+        out[name] = {"data": rms(a - act), "mean": rms(a[:, :A] - mu) if mu is not None else None}
+    return out
+
+
 def main(args: OracleConfig) -> dict:
     torch.set_num_threads(args.threads)
     run = config.load_run(args.checkpoint)
@@ -215,7 +250,10 @@ def main(args: OracleConfig) -> dict:
     rows = {k: {"mean": float(v.mean()), "se": se(v)} for k, v in scores.items()}
     steps = {f"{a} -> {b}": {"mean": float((scores[b] - scores[a]).mean()),
                              "se": se(scores[b] - scores[a])} for a, b in links}  # fmt: skip
-    recon = reconstruction(run, config.load_episodes(cfg), args.chunks)
+    episodes = config.load_episodes(cfg)
+    recon = reconstruction(run, episodes, args.chunks)
+    (mean, _), *_ = pols.values()
+    sources = action_sources(run, episodes, args.chunks, mean if len(pols) == 1 else None)
     md = [f"# Oracle check: {args.checkpoint}", "",
           f"{len(slots)} episodes ({per} per regime {', '.join(settings.regimes)}), "
           f"episode set {args.seed}; D4RL-normalized score, mean ± SE.", "",
@@ -230,10 +268,19 @@ def main(args: OracleConfig) -> dict:
            "field's std in the data):", "", "| field | RMSE | relative |",
            "|---|---|---|"]  # fmt: skip
     md += [f"| {k} | {v['rmse']:.4g} | {v['rel']:.3f} |" for k, v in recon.items()]
+    md += ["", "The current token's macro-action decoded from each depth prefix of its codes "
+           "and from the unquantized latent (RMSE per action dimension, env units, held-out "
+           "chunks): against the data's actions, and its first action against the behavior's "
+           "mean action (the data's row: its noise):", "",
+           "| decoded from | vs the data | first action vs the behavior's mean |",
+           "|---|---|---|"]  # fmt: skip
+    f = lambda v: "—" if v is None else f"{v:.3f}"
+    md += [f"| {k} | {f(v['data'])} | {f(v['mean'])} |" for k, v in sources.items()]
     text = "\n".join(md) + "\n"
     print(text)
     out = Path(args.checkpoint) / "eval" / "oracle" / f"seed{args.seed}"
     res = {"scores": rows, "links": steps, "action_mae": mae, "reconstruction": recon,
+           "action_sources": sources,
            "slots": slots,
            "returns": {k: v.tolist() for k, v in returns.items()}}  # fmt: skip
     data.atomic_write_text(out / "oracle.json", json.dumps(res, indent=1))

@@ -65,6 +65,10 @@ def test_oracle_check_runs_the_chain(tiny_run):
     assert set(res["reconstruction"]) >= {"action (current)", "G (next)", "obs (next)"}
     assert all(np.isfinite(v["rmse"]) and v["rel"] > 0 for v in res["reconstruction"].values())
     assert (tiny_run / "eval/oracle/seed1/oracle.md").is_file()
+    src = res["action_sources"]  # D = 1 here: its decode is the forward pass's reconstruction
+    assert list(src) == ["the data", "D = 1", "unquantized z"] and src["the data"]["data"] == 0
+    assert src["D = 1"]["data"] == pytest.approx(res["reconstruction"]["action (current)"]["rmse"])
+    assert src["the data"]["mean"] > 0 and src["unquantized z"]["mean"] > 0  # the noise
 
 
 def test_q_check_scores_the_executed_choice(tiny_run, tmp_path):
