@@ -51,7 +51,7 @@ class PriorConfig:
 PRIOR_PRESETS = {
     "paper": dict(width=512, n_layer=4, n_head=4, dropout=0.1),
     "paper-adroit": dict(width=256, n_layer=4, n_head=4, dropout=0.1),
-    "cpu": dict(width=128, n_layer=2, n_head=4, dropout=0.1),
+    "cpu": dict(width=128, n_layer=2, n_head=4, dropout=0.0),  # NOTE(deviation): as rqvae.py
     "tiny": dict(width=32, n_layer=1, n_head=2, dropout=0.0),
 }
 

@@ -84,7 +84,9 @@ RQVAE_PRESETS = {
     "paper-adroit": dict(
         width=256, code_dim=512, n_layer=4, n_head=4, dropout=0.1, codebook_size=512, depth=3
     ),
-    "cpu": dict(width=128, code_dim=128, n_layer=2, n_head=4, dropout=0.1, codebook_size=512),
+    # NOTE(deviation): no dropout at the cpu preset's size and length (the paper's 0.1 cost
+    # the search about 10 points on Hopper medium; docs/results.md)
+    "cpu": dict(width=128, code_dim=128, n_layer=2, n_head=4, dropout=0.0, codebook_size=512),
     "tiny": dict(width=32, code_dim=16, n_layer=1, n_head=2, dropout=0.0, codebook_size=32),
 }
 

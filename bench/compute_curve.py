@@ -93,9 +93,10 @@ def point(run: Path, cc: CurveConfig) -> dict:
     cfg = config.load_config(run)
     adroit = cfg.env in envs.ADROIT
     n = cc.episodes or (config.ADROIT_EPISODES if adroit else 10)
-    settings = config.EvalSettings(
-        episodes=n, heldout=not adroit, seed=cc.eval_seed, max_steps=cc.max_steps
-    )
+    spec = envs.get_spec(cfg.env)  # the episodes of bench/tables.py, so that they are shared
+    regimes = sorted(spec.train_regimes + spec.heldout_regimes)
+    settings = config.EvalSettings(regimes=tuple(str(r) for r in regimes), episodes=n,
+                                   seed=cc.eval_seed, max_steps=cc.max_steps)  # fmt: skip
     labels = [f"tree_depth={cfg.planner.tree_depth}", "tree_depth=0"]
     res = evaluate.evaluate(run, settings, None, labels)
     itap, h0 = (envs.normalized_score(cfg.env, res["settings"][k]["returns"]) for k in labels)
