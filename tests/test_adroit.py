@@ -145,3 +145,16 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     assert row["paper"] == "95.05 ± 3.12"
     again = t.main(t.TablesConfig("adroit", **kw, train=False))["rows"]  # reused, not retrained
     assert again == [row] and len(list(tmp_path.glob("door__*"))) == 1
+    # the context probe's hidden variable on a POMDP run: the masked channels, unmasked
+    spec = importlib.util.spec_from_file_location("context_probe", ROOT / "bench/context_probe.py")
+    cp = importlib.util.module_from_spec(spec)
+    sys.modules["context_probe"] = cp
+    spec.loader.exec_module(cp)
+    loaded = config.load_run(run)
+    ch, target, names = cp.held_out_chunks(loaded.cfg, loaded.norm, 16)
+    mask = list(envs.get_spec("door").pomdp_mask)
+    assert names == [f"obs[{i}] (masked)" for i in mask] and target.shape == (16, len(mask))
+    lay = loaded.cfg.rqvae.layout
+    assert (ch.tokens[:, loaded.cfg.context_len, lay.obs][:, mask] * loaded.norm.std[lay.obs][mask]
+            + loaded.norm.mean[lay.obs][mask]).abs().max() < 1e-4  # the agent does not see them
+    assert np.abs(target).max() > 0

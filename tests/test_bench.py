@@ -198,3 +198,21 @@ def test_compute_curve_pairs_each_run_and_names_its_changes(tiny_run, tmp_path):
     for ext in ("json", "md", "png"):
         assert (tmp_path / f"compute-hopper-medium.{ext}").is_file()
     assert "stage1.steps 20" in (tmp_path / "compute-hopper-medium.md").read_text()
+
+
+def test_context_probe_measures_what_the_context_adds(tiny_run):
+    cp = bench("context_probe")
+    res = cp.main(cp.ProbeConfig(str(tiny_run), chunks=64, threads=1))
+    assert res["hidden"] == ["force regime"] and set(res["r2"]) == {"full context",
+                                                                    "context blanked"}
+    assert all(np.isfinite(v) for v in res["r2"].values())
+    assert all(v["kl"] >= 0 and 0 <= v["greedy_changed"] <= 1 for v in res["sensitivity"].values())
+    run = config.load_run(tiny_run)
+    ch, target, _ = cp.held_out_chunks(run.cfg, run.norm, 32)
+    none = cp.sensitivity(run, ch, slice(0, 1), 0.0)  # no shift, no change
+    assert none["kl"] == pytest.approx(0.0, abs=1e-6) and none["greedy_changed"] == 0
+    np.testing.assert_array_equal(target[:, 0], ch.regime.numpy())
+    x = np.random.default_rng(0).normal(size=(400, 3))  # the probe: exact on a linear target
+    assert cp.ridge_r2(x, x @ [[1.0], [2.0], [0.0]], 1e-6) == pytest.approx(1.0, abs=1e-4)
+    assert cp.ridge_r2(x, np.random.default_rng(1).normal(size=(400, 1)), 1e-6) < 0.1
+    assert (tiny_run / "eval/probe/probe.md").is_file()

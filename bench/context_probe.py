@@ -1,0 +1,153 @@
+"""What the context carries: a linear probe for the hidden variable, and how much the prior's
+choice moves with the context's rewards (a diagnostic, not a test).
+
+    python bench/context_probe.py --checkpoint runs/<run> [--chunks 4096] [--threads 1]
+
+On held-out chunks (the run's validation episodes), with the agent's own pipeline: the c
+context tokens are encoded to codes by the RQ-VAE, and the prior's state ``h`` at the current
+token is ``Prior.context_state(current observation, context codes)``, the state that picks
+the stack the agent plays.
+
+(a) **Probe.** Ridge regression from ``h`` to the hidden variable -- the episode's force
+    regime on Stochastic MuJoCo; on a POMDP run the masked observation channels (pen: the
+    goal), read from the unmasked data -- fitted on half the chunks, R^2 on the other half;
+    and the same with the context blanked (every context token a pad, as at an episode's
+    start), so that the difference is what the history adds beyond the current observation.
+(b) **Sensitivity.** The KL divergence of the prior's depth-1 distribution, and the share of
+    chunks whose greedy depth-1 code changes, when every context token's G^(L) is shifted by
+    ``--shift`` of its spread in the data (then re-encoded), against the same shift of the
+    context tokens' observations.
+
+Writes ``<run>/eval/probe/probe.{json,md}``.
+"""
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import config  # noqa: E402
+import data  # noqa: E402
+import envs  # noqa: E402
+
+
+@dataclass
+class ProbeConfig:
+    checkpoint: str
+    """Run directory written by train.py."""
+    chunks: int = 4096
+    """Held-out chunks (half fit the probe, half score it)."""
+    shift: float = 1.0
+    """The sensitivity's shift, in stds of the field in the data (normalized units)."""
+    ridge: float = 1e-2
+    """Ridge penalty per chunk of the probe (on standardized states)."""
+    threads: int = 1
+
+
+def held_out_chunks(cfg: config.TrainConfig, norm, n: int):
+    """n chunks of the run's validation episodes (as the run normalizes them) and the hidden
+    variable of each, ``(n, k)``: the regime, or on a POMDP run the masked channels of the
+    unmasked current observation."""
+    plain = config.load_episodes(dataclasses.replace(cfg, pomdp=False))
+    _, val = data.split_episodes(plain, cfg.val_frac, cfg.seed)
+    mask = list(envs.get_spec(cfg.env).pomdp_mask) if cfg.pomdp else []
+    seen = [dataclasses.replace(e, observations=envs.mask_observations(cfg.env, e.observations))
+            for e in val] if cfg.pomdp else val  # fmt: skip
+    sampler = data.ChunkSampler(seen, cfg.macro_len, cfg.context_len, cfg.gamma, norm,
+                                cfg.absorbing)  # fmt: skip
+    idx = sampler.sample_index(n, np.random.default_rng(12345))
+    ch = sampler.chunk_of(idx)
+    if cfg.pomdp:  # the current observation's hidden channels, from the unmasked episodes
+        ep, t = sampler.ep_of_step[idx], sampler.t_of_step[idx]
+        obs = np.stack([val[e].observations[k] for e, k in zip(ep, t)])
+        target, names = obs[:, mask], [f"obs[{i}] (masked)" for i in mask]
+    else:
+        target, names = ch.regime.numpy()[:, None], ["force regime"]
+    return ch, target.astype(np.float64), names
+
+
+@torch.no_grad()
+def prior_state(run: config.Run, tokens, pad, blank: bool = False) -> torch.Tensor:
+    """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)``."""
+    rq, pr, c = run.model.rq, run.model.prior, run.cfg.context_len
+    lay = run.cfg.rqvae.layout
+    ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
+    codes = rq.encode(tokens[:, :c], ctx_pad)
+    mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
+    h, _ = pr.context_state(tokens[:, c, lay.obs] * std + mean, codes, ctx_pad)
+    return h
+
+
+def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float) -> float:
+    """R^2 (mean over targets) of a ridge fit on the first half of the rows, on the second."""
+    n = len(x) // 2
+    mu, sd = x[:n].mean(0), x[:n].std(0) + 1e-8
+    X = np.c_[(x - mu) / sd, np.ones(len(x))]
+    A = X[:n].T @ X[:n] + lam * n * np.eye(X.shape[1])
+    w = np.linalg.solve(A, X[:n].T @ y[:n])
+    resid = ((X[n:] @ w - y[n:]) ** 2).sum(0)
+    total = ((y[n:] - y[:n].mean(0)) ** 2).sum(0)
+    return float(np.mean(1 - resid / np.maximum(total, 1e-12)))
+
+
+@torch.no_grad()
+def sensitivity(run: config.Run, ch, field: slice, shift: float) -> dict:
+    """KL(base || shifted) of the depth-1 distribution and the share of changed greedy
+    depth-1 codes when the context tokens' ``field`` moves by ``shift`` (normalized)."""
+    c, pr = run.cfg.context_len, run.model.prior
+    moved = ch.tokens.clone()
+    real = ~ch.pad[:, :c]
+    moved[:, :c, field] += shift * real.unsqueeze(-1)
+    base = torch.log_softmax(pr.head_logits(prior_state(run, ch.tokens, ch.pad), None, 0), -1)
+    new = torch.log_softmax(pr.head_logits(prior_state(run, moved, ch.pad), None, 0), -1)
+    kl = (base.exp() * (base - new)).sum(-1)
+    changed = base.argmax(-1) != new.argmax(-1)
+    return {"kl": float(kl.mean()), "greedy_changed": float(changed.float().mean())}
+
+
+def main(args: ProbeConfig) -> dict:
+    torch.set_num_threads(args.threads)
+    run = config.load_run(args.checkpoint)
+    cfg = run.cfg
+    ch, target, names = held_out_chunks(cfg, run.norm, args.chunks)
+    r2 = {
+        "full context": ridge_r2(prior_state(run, ch.tokens, ch.pad).numpy(), target, args.ridge),
+        "context blanked": ridge_r2(
+            prior_state(run, ch.tokens, ch.pad, blank=True).numpy(), target, args.ridge
+        ),
+    }
+    lay = cfg.rqvae.layout
+    sens = {
+        f"context G^(L) + {args.shift:g} std": sensitivity(
+            run, ch, slice(lay.GL, lay.GL + 1), args.shift
+        ),
+        f"context observations + {args.shift:g} std": sensitivity(run, ch, lay.obs, args.shift),
+    }
+    md = [f"# Context probe: {args.checkpoint}", "",
+          f"{args.chunks} held-out chunks; hidden variable: {', '.join(names)}.", "",
+          "| prior state from | probe R^2 (held-out half) |", "|---|---|"]  # fmt: skip
+    md += [f"| {k} | {v:.3f} |" for k, v in r2.items()]
+    md += ["", "| context change | KL of the depth-1 distribution (nats) | greedy code changed |",
+           "|---|---|---|"]  # fmt: skip
+    md += [f"| {k} | {v['kl']:.4f} | {100 * v['greedy_changed']:.1f} % |" for k, v in sens.items()]
+    text = "\n".join(md) + "\n"
+    print(text)
+    out = Path(args.checkpoint) / "eval" / "probe"
+    res = {"hidden": names, "r2": r2, "sensitivity": sens, "chunks": args.chunks}
+    data.atomic_write_text(out / "probe.json", json.dumps(res, indent=1))
+    data.atomic_write_text(out / "probe.md", text)
+    print(f"wrote {out}/probe.json, probe.md")
+    return res
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(ProbeConfig))
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"error: {e}")
