@@ -12,7 +12,9 @@ the stack the agent plays.
     regime on Stochastic MuJoCo; on a POMDP run the masked observation channels (pen: the
     goal), read from the unmasked data -- fitted on half the chunks, R^2 on the other half;
     and the same with the context blanked (every context token a pad, as at an episode's
-    start), so that the difference is what the history adds beyond the current observation.
+    start), so that the difference is what the history adds beyond the current observation;
+    and the same probe on the raw normalized tokens (context and current), what a linear
+    read-out of the data itself finds.
 (b) **Sensitivity.** The KL divergence of the prior's depth-1 distribution, and the share of
     chunks whose greedy depth-1 code changes, when every context token's G^(L) is shifted by
     ``--shift`` of its spread in the data (then re-encoded), against the same shift of the
@@ -116,11 +118,14 @@ def main(args: ProbeConfig) -> dict:
     run = config.load_run(args.checkpoint)
     cfg = run.cfg
     ch, target, names = held_out_chunks(cfg, run.norm, args.chunks)
+    c = cfg.context_len
+    raw = ch.tokens[:, : c + 1].flatten(1).numpy()  # what the data itself holds
     r2 = {
         "full context": ridge_r2(prior_state(run, ch.tokens, ch.pad).numpy(), target, args.ridge),
         "context blanked": ridge_r2(
             prior_state(run, ch.tokens, ch.pad, blank=True).numpy(), target, args.ridge
         ),
+        "the raw tokens (context + current), no model": ridge_r2(raw, target, args.ridge),
     }
     lay = cfg.rqvae.layout
     sens = {

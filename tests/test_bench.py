@@ -203,7 +203,7 @@ def test_compute_curve_pairs_each_run_and_names_its_changes(tiny_run, tmp_path):
 def test_context_probe_measures_what_the_context_adds(tiny_run):
     cp = bench("context_probe")
     res = cp.main(cp.ProbeConfig(str(tiny_run), chunks=64, threads=1))
-    assert res["hidden"] == ["force regime"] and set(res["r2"]) == {"full context",
+    assert res["hidden"] == ["force regime"] and set(res["r2"]) >= {"full context",
                                                                     "context blanked"}
     assert all(np.isfinite(v) for v in res["r2"].values())
     assert all(v["kl"] >= 0 and 0 <= v["greedy_changed"] <= 1 for v in res["sensitivity"].values())
