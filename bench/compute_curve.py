@@ -142,11 +142,12 @@ def plot(points: list[dict], path: Path) -> None:
         y = np.array([p[label] for p in points])
         ax.errorbar(x, y[:, 0], y[:, 1], fmt=marker, capsize=3, label=label)
     for p in points:
-        ax.annotate(p["changes"].replace(", ", "\n"), (p["total_minutes"], p["I-TAP"][0]),
+        ax.annotate(f"{p['changes']} (seed {p['seed']})".replace(", ", "\n"),
+                    (p["total_minutes"], p["I-TAP"][0]),
                     fontsize=6, xytext=(4, 4), textcoords="offset points")  # fmt: skip
     if np.isfinite(points[0]["dataset_score"]):
         ax.axhline(points[0]["dataset_score"], c="k", lw=0.8, ls="--", label="dataset")
-    ax.set_xlabel("training minutes (both stages, one thread)")
+    ax.set_xlabel("training minutes (both stages, as each run ran)")
     ax.set_ylabel("D4RL normalized score")
     ax.set_title(f"{points[0]['env']} {points[0]['dataset']}: score against training time",
                  fontsize=9)  # fmt: skip
