@@ -233,7 +233,7 @@ def policy_episodes(name, regimes, seeds, act, max_steps: int = 0, pomdp: bool =
     for _ in range(max_steps or envs.get_spec(name).max_steps):
         running = ~batch.done
         obs, reward, term, _ = batch.step(np.clip(act(obs), -1.0, 1.0))
-        returns += np.where(running, reward, 0.0)
+        returns += reward  # 0 for slots already done
         length += running
         fell |= term
         if batch.done.all():
@@ -282,12 +282,7 @@ def evaluate_clone(run: config.Run, slots, seeds, settings: EvalSettings, key, p
     act = lambda obs: pi(torch.as_tensor(obs, dtype=torch.float32)).numpy()
     with torch.no_grad():
         ep = policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, run.cfg.pomdp)
-    res = summarize(run.cfg.env, slots, ep["returns"])
-    res.update(planner=record, provenance=prov, wall_seconds=time.time() - t0,
-               returns=ep["returns"].tolist(), lengths=ep["lengths"].tolist(),
-               falls=ep["falls"].tolist(), mean_length=float(ep["lengths"].mean()),
-               fall_rate=float(ep["falls"].mean()),
-               success_rate=float(ep["success"].mean()))  # fmt: skip
+    res = episode_record(run.cfg.env, slots, ep, record, prov, time.time() - t0)
     print(f"[{BC}] mean normalized score {res['mean']:.1f} (the memoryless clone)")
     return res
 
@@ -296,6 +291,18 @@ def standard_error(x) -> float:
     """Standard error of the mean of ``x`` (0 for a single value)."""
     x = np.asarray(x, dtype=np.float64).ravel()
     return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def episode_record(name: str, slots, ep: dict, planner: dict, prov: dict, seconds: float):
+    """One setting's entry of ``results.json``: the scores (``summarize``), what produced them
+    (``planner``: its settings, or the clone's record; ``provenance``) and the episodes."""
+    res = summarize(name, slots, ep["returns"])
+    res.update(planner=planner, provenance=prov, wall_seconds=seconds,
+               returns=ep["returns"].tolist(), lengths=ep["lengths"].tolist(),
+               falls=ep["falls"].tolist(), mean_length=float(ep["lengths"].mean()),
+               fall_rate=float(ep["falls"].mean()),
+               success_rate=float(ep["success"].mean()))  # fmt: skip
+    return res
 
 
 def summarize(name: str, regimes, returns) -> dict:
@@ -382,18 +389,9 @@ def evaluate(
         ep = run_episodes(
             run, slots, seeds, pcfg, settings.max_steps, settings.replan_every, desc=label
         )
-        res = summarize(name, slots, ep["returns"])
+        res = episode_record(name, slots, ep, dataclasses.asdict(pcfg), prov, time.time() - t0)
         dt = np.array(ep["decision_seconds"])
         res.update(
-            planner=dataclasses.asdict(pcfg),
-            provenance=prov,
-            wall_seconds=time.time() - t0,
-            returns=ep["returns"].tolist(),
-            lengths=ep["lengths"].tolist(),
-            falls=ep["falls"].tolist(),
-            mean_length=float(ep["lengths"].mean()),
-            fall_rate=float(ep["falls"].mean()),
-            success_rate=float(ep["success"].mean()),
             seconds_per_decision_call=float(dt[:, 0].mean()) if len(dt) else 0.0,
             mean_batch=float(dt[:, 1].mean()) if len(dt) else 0.0,
         )

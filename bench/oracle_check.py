@@ -88,22 +88,14 @@ def behaviors(name: str, dataset: str) -> dict:
 
 
 def run_policy(name, slots, seeds, act, T: int, noisy: bool) -> np.ndarray:
-    """Episodes of a policy acting every step on full observations -> returns ``(R,)``."""
-    batch = envs.EnvBatch(name, slots)
-    obs = batch.reset(seeds)
-    gens = evaluate.planner_generators(seeds, stream=23)  # the behavior's noise
-    ret = np.zeros(batch.num)
-    for _ in range(T):
-        if batch.done.all():
-            break
-        if noisy:
-            a = np.concatenate([act(obs[i : i + 1], gens[i]) for i in range(batch.num)])
-        else:
-            a = act(obs)
-        obs, r, _, _ = batch.step(a)
-        ret += r
-    batch.close()
-    return ret
+    """Episodes of a policy acting every step on full observations -> returns ``(R,)``
+    (``evaluate.policy_episodes``; a noisy policy draws from each episode's own stream)."""
+    if noisy:
+        gens = evaluate.planner_generators(seeds, stream=23)  # the behavior's noise
+        step = lambda obs: np.concatenate([act(obs[i : i + 1], g) for i, g in enumerate(gens)])
+    else:
+        step = act
+    return evaluate.policy_episodes(name, slots, seeds, step, T)["returns"]
 
 
 def lookahead(name, batch, live, act, L: int) -> np.ndarray:
@@ -155,15 +147,22 @@ def run_oracle_codes(run, slots, seeds, act, T: int) -> dict:
     return {"returns": hist.rew[:, :T].sum(1), "action_mae": float(np.concatenate(err).mean())}
 
 
+def held_out_chunks(run, episodes, n: int) -> data.Chunk:
+    """n chunks of the run's validation episodes, normalized as the run normalizes (the same
+    chunks on every call)."""
+    cfg = run.cfg
+    _, val = data.split_episodes(episodes, cfg.val_frac, cfg.seed)
+    sampler = data.ChunkSampler(val, cfg.macro_len, cfg.context_len, cfg.gamma, run.norm,
+                                cfg.absorbing)  # fmt: skip
+    return sampler.sample(n, np.random.default_rng(12345))
+
+
 @torch.no_grad()
 def reconstruction(run, episodes, n: int) -> dict:
     """Per-field RMSE of the RQ-VAE on held-out chunks, in env units and over the field's
     std in the data, at the current (c) and next (c + 1) token."""
     cfg, norm = run.cfg, run.norm
-    _, val = data.split_episodes(episodes, cfg.val_frac, cfg.seed)
-    sampler = data.ChunkSampler(val, cfg.macro_len, cfg.context_len, cfg.gamma, norm,
-                                cfg.absorbing)  # fmt: skip
-    ch = sampler.sample(n, np.random.default_rng(12345))
+    ch = held_out_chunks(run, episodes, n)
     x_hat = run.model.rq(ch.tokens, ch.pad, ch.valid)[1].x_hat
     diff = (x_hat - ch.tokens).numpy() * norm.std  # env units
     lay = cfg.rqvae.layout
@@ -194,10 +193,7 @@ def action_sources(run, episodes, n: int, mean=None) -> dict:
     and (``mean``: the behavior's mean-action function) the first action against the
     behavior's mean action at that observation. The data's own row is its noise."""
     cfg, norm, rq = run.cfg, run.norm, run.model.rq
-    _, val = data.split_episodes(episodes, cfg.val_frac, cfg.seed)
-    sampler = data.ChunkSampler(val, cfg.macro_len, cfg.context_len, cfg.gamma, norm,
-                                cfg.absorbing)  # fmt: skip
-    ch = sampler.sample(n, np.random.default_rng(12345))
+    ch = held_out_chunks(run, episodes, n)
     lay, c, A = cfg.rqvae.layout, cfg.context_len, cfg.rqvae.act_dim
     z = rq.encode_z(ch.tokens, ch.pad)
     _, partial, _ = rqvae.residual_quantize(z, rq.codebook, cfg.rqvae.depth)

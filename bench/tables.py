@@ -242,15 +242,8 @@ def expert_reference(task: str, seeds, max_steps: int = 0, masked: bool = False)
     (env reset seeds, as in ``evaluate``); it sees full observations unless ``masked`` (the
     POMDP mask)."""
     policy = collect.DapgPolicy.load(task)
-    batch = envs.EnvBatch(task, [0.0] * len(seeds), pomdp=masked)
-    obs, returns = batch.reset(seeds), np.zeros(len(seeds))
-    for _ in range(max_steps or envs.get_spec(task).max_steps):
-        obs, reward, _, _ = batch.step(np.clip(policy.mean(obs), -1.0, 1.0))
-        returns += reward
-        if batch.done.all():
-            break
-    batch.close()
-    return returns, batch.success.copy()
+    ep = evaluate.policy_episodes(task, [0.0] * len(seeds), seeds, policy.mean, max_steps, masked)
+    return ep["returns"], ep["success"]
 
 
 def mean_se(x: np.ndarray) -> tuple[float, float]:
