@@ -432,6 +432,13 @@ class TokenTable:
         self.absorbing = np.array([absorbing and bool(ep.terminations[-1]) for ep in episodes])
         self.layout = TokenLayout(self.obs_dim, self.act_dim, L)
 
+    def token_rows(self) -> np.ndarray:
+        """``(rows,)`` bool: the rows of (G, G^(L), o) that start a real token (every row but
+        each episode's final observation)."""
+        ok = np.ones(len(self.G), bool)
+        ok[self.row0 + self.lengths] = False
+        return ok
+
     def tokens(self, ep: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tokens at episode ``ep`` and primitive time ``t`` (same shape S, t may be < 0 or
         past the end) -> (tokens ``(*S, F)`` in env units, real ``(*S,)`` bool).
@@ -465,8 +472,7 @@ class Normalizer:
 
     @classmethod
     def fit(cls, table: TokenTable) -> Normalizer:
-        row_ok = np.ones(len(table.G), bool)
-        row_ok[table.row0 + table.lengths] = False  # the final rows are not token starts
+        row_ok = table.token_rows()
         act_rows = np.concatenate(
             [table.act[a0 : a0 + n] for a0, n in zip(table.act0, table.lengths)]
         )

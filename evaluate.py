@@ -114,7 +114,8 @@ class History:
 def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, norm):
     """Context tokens at times ``t - cL .. t - L`` of the episodes ``live``, normalized with
     ``norm`` and zero at pads, as ``data.ChunkSampler`` lays out a chunk's context (G = 0: the
-    encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start)."""
+    encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start), and
+    the context's G^(L) in env units ``(R, c)`` (zero at pads), from the real rewards."""
     obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
     layout = data.TokenLayout(obs.shape[-1], act.shape[-1], L)
     starts = t + (np.arange(c) - c) * L  # (c,)
@@ -124,7 +125,7 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     pad = np.broadcast_to(starts < 0, GL.shape).copy()
     tokens[pad] = 0.0
     tokens[..., layout.G] = 0.0
-    return tokens, pad
+    return tokens, pad, np.where(pad, 0.0, GL).astype(np.float32)
 
 
 @dataclass
@@ -134,6 +135,7 @@ class Decision:
     obs: torch.Tensor  # (R, obs_dim) env units
     codes: torch.Tensor  # (R, c, D) context code stacks
     pad: torch.Tensor  # (R, c)
+    gl: torch.Tensor  # (R, c) the context's G^(L), env units, from the real rewards
     plan: mcts.Plan
 
 
@@ -145,11 +147,12 @@ def decide(run: config.Run, hist: History, live, t: int, planner, generators) ->
     rq, cfg = run.model.rq, run.cfg
     dev = rq.codebook.device
     L, c = cfg.macro_len, cfg.context_len
-    tok, pad = context_tokens(hist, live, t, L, c, cfg.gamma, run.norm)
-    pad = torch.from_numpy(pad).to(dev)
+    tok, pad, gl = context_tokens(hist, live, t, L, c, cfg.gamma, run.norm)
+    pad, gl = torch.from_numpy(pad).to(dev), torch.from_numpy(gl).to(dev)
     codes = rq.encode(torch.from_numpy(tok).to(dev), pad)
     obs = torch.from_numpy(hist.obs[live, t]).to(dev)
-    return Decision(obs, codes, pad, mcts.plan(run.model, obs, codes, pad, planner, generators))
+    plan = mcts.plan(run.model, obs, codes, pad, planner, generators, gl)
+    return Decision(obs, codes, pad, gl, plan)
 
 
 @torch.no_grad()

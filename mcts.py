@@ -7,12 +7,13 @@ Space" (``build_tree`` follows it step by step) and ``SampleStack``.
 A decision node is ``(o, ctx)``: an observation and the last c code stacks. An edge out of it
 is a code stack k. Its score is ``mean_n [G^(L)(k) + gamma^L G(y_next^n)]`` over N outcome
 stacks sampled from the prior and decoded; the successor node is ``(mean_n o_next^n,
-ctx[1:] + [k])``. The tree is built level by level, every stage of a level one batched model
-call over all nodes of all R roots, then searched with P-UCT for a fixed number of
-iterations, vectorized over the R trees, in numpy.
+ctx[1:] + [k])`` (for a model that reads the context's rewards, their G^(L) slide with it:
+the real ones, then the decoded G^(L) of the path's stacks). The tree is built level by
+level, every stage of a level one batched model call over all nodes of all R roots, then
+searched with P-UCT for a fixed number of iterations, vectorized over the R trees, in numpy.
 
 This file imports no model: the planner talks to the RQ-VAE + prior through
-``PlannerModel`` (the real adapter lives in ``evaluate.py``; the tests use a fake).
+``PlannerModel`` (the real adapter is ``prior.LatentModel``; the tests use a fake).
 
 Shapes: ``R`` roots (parallel episodes), ``W`` nodes of a level per root, ``S`` candidates per
 node, ``N`` outcomes, ``D`` depth, ``c`` context length, ``Nn`` nodes per tree (flat).
@@ -89,8 +90,10 @@ class PlannerModel(Protocol):
     -- and returns an opaque per-node state (the real model caches the context's keys and
     values there); every other call is about candidates of those P nodes."""
 
-    def node(self, obs, ctx, pad):
-        """Per-node state for the calls below."""
+    def node(self, obs, ctx, pad, gl=None):
+        """Per-node state for the calls below; ``gl`` ``(P, c)``: the context tokens' G^(L)
+        in env units (real rewards at the root, the decoded G^(L) of the stacks a node's
+        path appended), or None (a model that reads it uses its own estimate)."""
 
     def sample(self, node, n_coarse: int, n_complete: int, u, temperature, top):
         """Candidate stacks ``(P, S, D)`` and untempered log-probs ``(P, S)``, drawn with
@@ -205,20 +208,23 @@ def expand_level(
     generators,
     shuffle_generators=None,
     greedy_first: bool = False,
+    gl=None,
 ):
     """Propose, score and keep children for every node of one level of all R trees.
 
-    obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``.
+    obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``,
+    gl ``(R, W, c)`` the contexts' G^(L) or None.
     Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
     per root, for ``value=blind`` only; ``greedy_first``: the greedy stack replaces each
     node's first sample, ``root_greedy``). Returns per kept child slot
     ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
-    children's obs, ctx, pad.
+    children's obs, ctx, pad, gl.
     """
     R, W, c, D = ctx.shape
     P, S, No = R * W, n_coarse * n_complete, cfg.n_outcomes
     dev = obs.device
-    node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c))
+    gl = None if gl is None else gl.reshape(P, c)
+    node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c), gl)
     xi, rho = cfg.sample_temperature, cfg.sample_top
     # 1. S candidate stacks per node (Alg. step 1: M x J at the root, B below)
     u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
@@ -271,6 +277,10 @@ def expand_level(
         ],
         2,
     )
+    child_gl = None  # the path's stacks enter the context with their decoded G^(L)
+    if gl is not None:
+        child_gl = torch.cat([gl[:, None, 1:].expand(-1, K, -1), pick(GL).unsqueeze(2)], 2)
+        child_gl = child_gl.reshape(R, W * K, c)
     return dict(
         logit=host[..., 0],
         GL=host[..., 1],
@@ -281,14 +291,16 @@ def expand_level(
         obs=pick(child_obs).reshape(R, W * K, -1),
         ctx=child_ctx.reshape(R, W * K, c, D),
         pad=child_pad.reshape(R, W * K, c),
+        gl=child_gl,
     )
 
 
 @torch.no_grad()
-def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> Tree:
+def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, gl=None) -> Tree:
     """App. A "Pre-constructing the Latent Search Space" for R roots at once.
 
-    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``; ``generators`` one
+    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``, gl ``(R, c)`` the
+    context's G^(L) (``PlannerModel.node``) or None; ``generators`` one
     ``torch.Generator`` per root. Level 1 proposes M x J stacks per root, levels 2..H
     propose B per node; every candidate is scored over N outcomes and the top kappa kept.
     """
@@ -297,6 +309,7 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
     R, c, D = ctx.shape
     levels = []
     o, cx, pd = obs.unsqueeze(1), ctx.unsqueeze(1), pad.unsqueeze(1)
+    g = None if gl is None else gl.unsqueeze(1)
     ok = torch.ones(R, 1, dtype=torch.bool)
     # value=blind draws its permutations from streams of their own, so the candidates it
     # proposes are those of the full planner wherever the kept sets agree
@@ -306,9 +319,10 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
     for h in range(1, cfg.tree_depth + 1):
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
         greedy = h == 1 and cfg.root_greedy
-        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy)
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, g)
         levels.append(lv)
-        o, cx, pd, ok = lv["obs"], lv["ctx"], lv["pad"], torch.from_numpy(lv["valid"])
+        o, cx, pd, g = lv["obs"], lv["ctx"], lv["pad"], lv["gl"]
+        ok = torch.from_numpy(lv["valid"])
     # flatten the levels: root, level 1, level 2, ...
     widths = [1] + [lv["valid"].shape[1] for lv in levels]
     offsets = np.cumsum([0] + widths)
@@ -452,7 +466,7 @@ class Plan:
     tree: Tree | None = None
 
 
-def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> Plan:
+def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, gl=None) -> Plan:
     """Build the tree, search it, pick the root child with the most visits (ties: higher Q).
 
     ``tree_depth == 0`` is the paper's H = 0 ablation: the prior's greedy stack, no search.
@@ -462,10 +476,10 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> 
     # NOTE(deviation): act_depth > 0 (off by default) executes a prefix of the stack
     act = lambda node, stack: model.macro_action(node, stack[:, : cfg.act_depth or None])
     if cfg.tree_depth == 0:
-        node = model.node(obs, ctx, pad)
+        node = model.node(obs, ctx, pad, gl)
         stack = model.greedy(node)
         return Plan(stack, act(node, stack), None, None, None)
-    tree = search(build_tree(model, obs, ctx, pad, cfg, generators), cfg)
+    tree = search(build_tree(model, obs, ctx, pad, cfg, generators, gl), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
     ok = tree.valid[rows, kids]
@@ -474,5 +488,5 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators) -> 
     # most visits, ties broken by the higher Q
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
-    actions = act(model.node(obs, ctx, pad), stack)
+    actions = act(model.node(obs, ctx, pad, gl), stack)
     return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)

@@ -10,6 +10,9 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
 * Depth head, one MLP shared over depths: logits of ``k_{t,l}`` from
   ``[h_t, depth embedding l, sum_{j<l} e(k_{t,j})]``. A stack is never expanded into D tokens.
 * ``prior_nll``, ``top_k_temp_cat``, batched sampling / log-probabilities for the planner.
+* Optional (``context_returns``, not in the paper): each context token's real G^(L), on a
+  symlog scale, is added to the embedding of its stack, so the reward reaches the prior
+  even where the codes dropped it.
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
 ``w`` width, ``n`` samples per row.
@@ -21,6 +24,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -42,6 +46,10 @@ class PriorConfig:
     n_layer: int = 2
     n_head: int = 4
     dropout: float = 0.1
+    context_returns: bool = False
+    """Also read each context token's real G^(L) (symlog, standardized) beside its codes, so
+    the reward reaches the prior even where the codes dropped it (DESIGN.md "The context's
+    rewards"; off: the paper's prior, codes only)."""
 
     @property
     def seq_len(self) -> int:
@@ -68,6 +76,20 @@ def check_compatible(prior_cfg: PriorConfig, rqvae_cfg) -> None:
 
 
 # --------------------------------------------------------------------------- pure functions
+
+
+def symlog(x):
+    """``sign(x) log(1 + |x|)``: a scale that a few large bonuses cannot dominate."""
+    if isinstance(x, torch.Tensor):
+        return torch.sign(x) * torch.log1p(x.abs())
+    return np.sign(x) * np.log1p(np.abs(x))
+
+
+def return_stats(gl: np.ndarray) -> tuple[float, float]:
+    """Mean and std of ``symlog(G^(L))`` over a dataset's tokens ``(N,)``: the standardization
+    of the context rewards the prior reads (``context_returns``)."""
+    z = symlog(np.asarray(gl, np.float64))
+    return float(z.mean()), float(max(z.std(), 1e-3))
 
 
 def top_k_temp_cat(
@@ -139,7 +161,7 @@ def per_depth(values: float | Sequence[float], depth: int) -> list[float]:
 class Prior(nn.Module):
     """Temporal trunk + shared MLP depth head (Sec. 3.2)."""
 
-    def __init__(self, cfg: PriorConfig, obs_mean=None, obs_std=None):
+    def __init__(self, cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0)):
         super().__init__()
         self.cfg = cfg
         w, K, D = cfg.width, cfg.codebook_size, cfg.depth
@@ -155,10 +177,28 @@ class Prior(nn.Module):
         std = torch.ones(cfg.obs_dim) if obs_std is None else torch.as_tensor(obs_std)
         self.register_buffer("obs_mean", mean.float())
         self.register_buffer("obs_std", std.float())
+        if cfg.context_returns:
+            # NOTE(deviation): the paper's prior reads codes only (off by default)
+            # a small MLP, not a linear map: a reward mixes levels (bonuses) with the small
+            # part that carries the hidden variable, and only a nonlinear read separates them
+            self.gl_emb = nn.Sequential(nn.Linear(1, w), nn.GELU(), nn.Linear(w, w))
+            self.register_buffer("gl_stats", torch.tensor(gl_stats, dtype=torch.float32))
 
-    def trunk_states(self, codes, pad, obs, past=None, start: int = 0, first: bool = True):
+    def return_features(self, gl, pad, start: int):
+        """What the trunk adds for the context rewards: ``gl_emb`` of the standardized
+        ``symlog(G^(L))`` ``(B, T')`` of tokens at positions ``start ..``, zero on pads and
+        from the current token on (position c: its G^(L) is what the planner predicts, masked
+        as in the encoder) -> ``(B, T', w)``."""
+        pos = start + torch.arange(pad.shape[1], device=pad.device)
+        known = ~pad & (pos < self.cfg.context_len)
+        z = (symlog(gl) - self.gl_stats[0]) / self.gl_stats[1]
+        return self.gl_emb(torch.where(known, z, 0.0).unsqueeze(-1)) * known.unsqueeze(-1)
+
+    def trunk_states(self, codes, pad, obs, past=None, start: int = 0, first: bool = True, gl=None):
         """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
-        ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``.
+        ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``,
+        ``gl`` ``(B, T')`` those tokens' G^(L) in env units (read with ``context_returns``
+        only; required there when a context position is among them).
 
         Position t reads the stack of t-1, so with ``first`` (a call from position 0) the
         start vector is prepended and h has ``T'+1`` rows: ``h[:, t]`` predicts the stack at
@@ -167,6 +207,13 @@ class Prior(nn.Module):
         """
         B = codes.shape[0]
         e = self.code_emb(codes).sum(-2)  # (B, T', w)
+        if self.cfg.context_returns and start < self.cfg.context_len:
+            if gl is None:
+                raise ValueError(
+                    "this prior reads the context's G^(L) (context_returns=True): pass gl, "
+                    "the context tokens' G^(L) in env units"
+                )
+            e = e + self.return_features(gl, pad, start)
         e = torch.where(pad.unsqueeze(-1), self.pad, e)
         if first:
             e = torch.cat([self.start.expand(B, 1, -1), e], 1)
@@ -195,9 +242,11 @@ class Prior(nn.Module):
             pre = pre + F.linear(partial, W_p)
         return self.head[2](self.head[1](pre))
 
-    def forward(self, codes: torch.Tensor, pad: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks."""
-        h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs)  # (B, T, w)
+    def forward(self, codes, pad, obs, gl=None) -> torch.Tensor:
+        """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
+        (``gl`` ``(B, T)``: the tokens' G^(L), env units, for ``context_returns``)."""
+        gl = None if gl is None else gl[:, :-1]
+        h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs, gl=gl)  # (B, T, w)
         W_h, W_d, W_p = self.head_parts()
         pre = F.linear(h, W_h).unsqueeze(2) + F.linear(self.depth_emb, W_d, self.head[0].bias)
         if self.cfg.depth > 1:  # (B, T, D, 2w); depth 1's partial sum is zero
@@ -207,10 +256,11 @@ class Prior(nn.Module):
 
     # -- the planner's queries: one trunk call for all rows ---------------------------------
 
-    def context_state(self, obs, ctx, pad):
+    def context_state(self, obs, ctx, pad, gl=None):
         """Trunk over a context: obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad
-        ``(N, c)`` -> h ``(N, w)`` predicting the current stack (position c), and the cache."""
-        h, cache = self.trunk_states(ctx, pad, obs)
+        ``(N, c)``, gl ``(N, c)`` the context's G^(L) (``context_returns``) -> h ``(N, w)``
+        predicting the current stack (position c), and the cache."""
+        h, cache = self.trunk_states(ctx, pad, obs, gl=gl)
         return h[:, -1], cache
 
     def select_cache(self, cache, index: torch.Tensor):
@@ -273,9 +323,10 @@ class Prior(nn.Module):
 # ``sample_from``, ``checkpoint`` (README "Changing the method").
 
 
-def build(cfg: PriorConfig, obs_mean=None, obs_std=None) -> Prior:
-    """The stage-2 model of ``cfg``; ``obs_mean`` / ``obs_std`` normalize its observation."""
-    return Prior(cfg, obs_mean, obs_std)
+def build(cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0)) -> Prior:
+    """The stage-2 model of ``cfg``; ``obs_mean`` / ``obs_std`` normalize its observation,
+    ``gl_stats`` (``return_stats``) the context rewards it reads with ``context_returns``."""
+    return Prior(cfg, obs_mean, obs_std, gl_stats)
 
 
 def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
@@ -283,10 +334,11 @@ def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
     return Prior.from_checkpoint(ckpt, expect)
 
 
-def loss(model, codes, pad, obs, mask) -> dict:
+def loss(model, codes, pad, obs, mask, gl=None) -> dict:
     """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
-    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units."""
-    return prior_nll(model(codes, pad, obs), codes, mask)
+    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, gl ``(B, T)`` the
+    tokens' G^(L) in env units (read only by a ``context_returns`` prior)."""
+    return prior_nll(model(codes, pad, obs, gl), codes, mask)
 
 
 # --------------------------------------------------------------------------- planner adapter
@@ -308,10 +360,14 @@ class LatentModel:
         self.c = prior_model.cfg.context_len
 
     @torch.no_grad()
-    def node(self, obs, ctx, pad) -> dict:
-        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``."""
-        h, pcache = self.prior.context_state(obs, ctx, pad)
-        _, dcache = self.rq.decode(ctx, pad, obs)
+    def node(self, obs, ctx, pad, gl=None) -> dict:
+        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, gl ``(P, c)``
+        the context's G^(L) in env units where known (None: the decoder's reconstruction of
+        it from the codes; read only by a ``context_returns`` prior)."""
+        x, dcache = self.rq.decode(ctx, pad, obs)
+        if gl is None and self.prior.cfg.context_returns:
+            gl = self.rq.fields(x)["GL"]
+        h, pcache = self.prior.context_state(obs, ctx, pad, gl)
         return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 
     @torch.no_grad()

@@ -379,8 +379,9 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     rq.eval().requires_grad_(False)
 
     # stage 2: prior on the frozen RQ-VAE's codes (per batch; in long runs a table of them)
-    c, o = cfg.context_len, cfg.rqvae.layout.obs
-    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o]).to(device)
+    c, o, gl_i = cfg.context_len, cfg.rqvae.layout.obs, data.GL_IDX
+    gl_stats = prior.return_stats(sampler.table.GL[sampler.table.token_rows()])
+    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
     std_o = torch.as_tensor(norm.std[o], device=device)
     val_tokens, val_pad, val_valid = to(val_chunk)
@@ -393,7 +394,8 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     def prior_batch(tokens, pad, valid, codes, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        return prior.loss(net, codes, pad, obs, valid & ~pad)
+        gl = tokens[..., gl_i] * float(norm.std[gl_i]) + float(norm.mean[gl_i])  # env units
+        return prior.loss(net, codes, pad, obs, valid & ~pad, gl)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)

@@ -5,8 +5,8 @@ choice moves with the context's rewards (a diagnostic, not a test).
 
 On held-out chunks (the run's validation episodes), with the agent's own pipeline: the c
 context tokens are encoded to codes by the RQ-VAE, and the prior's state ``h`` at the current
-token is ``Prior.context_state(current observation, context codes)``, the state that picks
-the stack the agent plays.
+token is ``Prior.context_state(current observation, context codes, their G^(L))`` (the G^(L)
+read only by a ``context_returns`` prior), the state that picks the stack the agent plays.
 
 (a) **Probe.** Ridge regression from ``h`` to the hidden variable -- the episode's force
     regime on Stochastic MuJoCo; on a POMDP run the masked observation channels (pen: the
@@ -82,7 +82,8 @@ def prior_state(run: config.Run, tokens, pad, blank: bool = False) -> torch.Tens
     ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
     codes = rq.encode(tokens[:, :c], ctx_pad)
     mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
-    h, _ = pr.context_state(tokens[:, c, lay.obs] * std + mean, codes, ctx_pad)
+    gl = torch.as_tensor(run.norm.unnormalize(tokens[:, :c, data.GL_IDX].numpy(), 1, 2))
+    h, _ = pr.context_state(tokens[:, c, lay.obs] * std + mean, codes, ctx_pad, gl)
     return h
 
 

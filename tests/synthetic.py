@@ -38,6 +38,7 @@ def linear_episodes(n=40, T=60, obs_dim=4, act_dim=2, seed=0, regimes=(0.0,)):
 
 def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overrides):
     """Randomly initialized tiny RQ-VAE + prior behind the planner's interface."""
+    pr_over = {"context_returns": overrides.pop("context_returns", False)}  # the prior's own
     rq_cfg = rqvae.RQVAEConfig(
         obs_dim=obs_dim,
         act_dim=act_dim,
@@ -45,7 +46,7 @@ def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overr
         context_len=context_len,
         **{**rqvae.RQVAE_PRESETS["tiny"], "depth": depth, **overrides},
     )
-    pr_over = {k: v for k, v in overrides.items() if k in ("n_layer", "n_head", "dropout")}
+    pr_over.update({k: v for k, v in overrides.items() if k in ("n_layer", "n_head", "dropout")})
     pr_cfg = prior.PriorConfig(
         obs_dim=obs_dim,
         codebook_size=rq_cfg.codebook_size,
@@ -82,3 +83,28 @@ def falling_episodes(n=150, T=40, p_fall=0.08, seed=0):
             )
         )
     return eps
+
+
+def reward_goal_episodes(n=400, T=6, switch=4, obs_dim=6, bonus=20.0, p_bonus=0.3, seed=0):
+    """A hidden goal ``g = +-1`` per episode that only the rewards reveal before it matters.
+    Until step ``switch`` the actions are uniform noise, whatever g; from then on they are
+    ``0.7 g``. A reward is ``0.3 g``, or on a random ``p_bonus`` of the steps a bonus of
+    ``bonus`` that says nothing about g and dominates the rewards' spread, as pen's bonuses
+    do. The observation is the phase flag (0 before the switch, 1 after) and noise. The
+    episode's regime is g; ``bonus_steps`` (the boolean ``(T,)`` per episode) is returned
+    beside the episodes."""
+    rng = np.random.default_rng(seed)
+    eps, bonus_steps = [], []
+    for _ in range(n):
+        g = rng.choice([-1.0, 1.0])
+        o = np.c_[np.arange(T + 1) >= switch, rng.normal(0, 0.3, (T + 1, obs_dim - 1))]
+        a = rng.uniform(-1, 1, (T, 2))
+        a[switch:] = 0.7 * g + rng.normal(0, 0.05, (T - switch, 2))
+        b = rng.random(T) < p_bonus
+        r = np.where(b, bonus, 0.3 * g)
+        trunc = np.zeros(T, bool)
+        trunc[-1] = True
+        eps.append(data.Episode(o.astype(np.float32), a.astype(np.float32), r.astype(np.float32),
+                                np.zeros(T, bool), trunc, g))  # fmt: skip
+        bonus_steps.append(b)
+    return eps, bonus_steps

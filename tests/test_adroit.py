@@ -108,8 +108,7 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path):
     assert (tmp_path / "data" / data.local_id("pen", "expert", 300) / "stats.json").is_file()
 
 
-def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path,
-                                                                  monkeypatch):
+def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path, monkeypatch):
     monkeypatch.setattr(evaluate, "BC_STEPS", 50)  # the BC column's clone, quickly
     spec = importlib.util.spec_from_file_location("tables", ROOT / "bench/tables.py")
     t = importlib.util.module_from_spec(spec)
@@ -155,6 +154,8 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     mask = list(envs.get_spec("door").pomdp_mask)
     assert names == [f"obs[{i}] (masked)" for i in mask] and target.shape == (16, len(mask))
     lay = loaded.cfg.rqvae.layout
-    assert (ch.tokens[:, loaded.cfg.context_len, lay.obs][:, mask] * loaded.norm.std[lay.obs][mask]
-            + loaded.norm.mean[lay.obs][mask]).abs().max() < 1e-4  # the agent does not see them
+    assert (
+        ch.tokens[:, loaded.cfg.context_len, lay.obs][:, mask] * loaded.norm.std[lay.obs][mask]
+        + loaded.norm.mean[lay.obs][mask]
+    ).abs().max() < 1e-4  # the agent does not see them
     assert np.abs(target).max() > 0

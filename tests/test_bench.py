@@ -139,8 +139,9 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys, monkeypatch):
                      "adroit-pen-cloned"]  # fmt: skip
 
 
-def test_tables_finish_an_interrupted_run_instead_of_starting_anew(tiny_run, tmp_path, capsys,
-                                                                   monkeypatch):
+def test_tables_finish_an_interrupted_run_instead_of_starting_anew(
+    tiny_run, tmp_path, capsys, monkeypatch
+):
     t = bench("tables")
     monkeypatch.setattr(t.evaluate, "BC_STEPS", 50)
     kw = dict(env="hopper", datasets=("medium",), preset="tiny", episodes=1, max_steps=4,
@@ -203,8 +204,10 @@ def test_compute_curve_pairs_each_run_and_names_its_changes(tiny_run, tmp_path):
 def test_context_probe_measures_what_the_context_adds(tiny_run):
     cp = bench("context_probe")
     res = cp.main(cp.ProbeConfig(str(tiny_run), chunks=64, threads=1))
-    assert res["hidden"] == ["force regime"] and set(res["r2"]) >= {"full context",
-                                                                    "context blanked"}
+    assert res["hidden"] == ["force regime"] and set(res["r2"]) >= {
+        "full context",
+        "context blanked",
+    }
     assert all(np.isfinite(v) for v in res["r2"].values())
     assert all(v["kl"] >= 0 and 0 <= v["greedy_changed"] <= 1 for v in res["sensitivity"].values())
     run = config.load_run(tiny_run)

@@ -21,8 +21,8 @@ class Fake:
     def _v(self, k):
         return self.value[k % len(self.value)].float()
 
-    def node(self, obs, ctx, pad):
-        self.nodes.append((ctx.clone(), pad.clone()))
+    def node(self, obs, ctx, pad, gl=None):
+        self.nodes.append((ctx.clone(), pad.clone(), None if gl is None else gl.clone()))
         return {"obs": obs}
 
     def sample(self, node, n_coarse, n_complete, u, temperature, top):
@@ -86,16 +86,19 @@ def test_node_counts_and_keeping():
 
 def test_the_context_slides_inside_the_tree():
     """A child's context is its parent's shifted by one plus the edge's stack (and its pad
-    shifted likewise): (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")."""
+    and the context's G^(L) shifted likewise, the edge's decoded G^(L) appended): (o',
+    ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")."""
     model = Fake(np.random.default_rng(0).normal(size=997))
     R, c = 2, 3
     ctx = torch.randint(0, 50, (R, c, 1))
     pad = torch.tensor([[True, True, False], [False, False, False]])
-    tree = mcts.build_tree(model, torch.zeros(R, 2), ctx, pad, cfg(), gens([0, 1]))
+    gl = torch.randn(R, c)
+    tree = mcts.build_tree(model, torch.zeros(R, 2), ctx, pad, cfg(), gens([0, 1]), gl)
     assert len(model.nodes) == 3  # H = 3 levels: the root, then its children, grandchildren
+    assert torch.equal(model.nodes[0][2], gl)
     for h in (1, 2):  # the nodes of level h + 1 are the kept children of level h
-        parent_ctx, parent_pad = model.nodes[h - 1]
-        child_ctx, child_pad = model.nodes[h]
+        parent_ctx, parent_pad, parent_gl = model.nodes[h - 1]
+        child_ctx, child_pad, child_gl = model.nodes[h]
         W = parent_ctx.shape[0] // R
         K = child_ctx.shape[0] // (R * W)
         p_ctx = parent_ctx.reshape(R, W, 1, c, 1).expand(-1, -1, K, -1, -1).reshape(R, -1, c, 1)
@@ -105,6 +108,12 @@ def test_the_context_slides_inside_the_tree():
         assert torch.equal(child_ctx[:, :, :-1], p_ctx[:, :, 1:])
         assert torch.equal(child_ctx[:, :, -1], edges)
         assert torch.equal(child_pad[:, :, :-1], p_pad[:, :, 1:]) and not child_pad[..., -1].any()
+        p_gl = parent_gl.reshape(R, W, 1, c).expand(-1, -1, K, -1).reshape(R, -1, c)
+        child_gl = child_gl.reshape(R, -1, c)
+        assert torch.equal(child_gl[:, :, :-1], p_gl[:, :, 1:])
+        ok = tree.valid[:, tree.level == h]
+        edge_gl = model._v(edges[..., 0])  # the Fake's decoded G^(L) of the edge
+        assert torch.allclose(child_gl[:, :, -1][ok], edge_gl[ok])
 
 
 def test_duplicates_merged_before_keeping():

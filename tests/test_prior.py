@@ -212,9 +212,38 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
         prior.load(model.checkpoint(), expect=tiny(width=64))
 
 
-def test_latent_model_cached_queries_match_full_passes():
+def test_context_returns_reads_only_the_contexts_rewards():
+    """With ``context_returns`` position t+1 reads token t's G^(L) for context tokens only:
+    not at pads, not the current token's (masked as in the encoder), never earlier positions."""
+    torch.manual_seed(0)
+    cfg = tiny(context_returns=True)  # c = 3: tokens 0-2 context, 3 current, 4 next
+    model = prior.build(cfg, gl_stats=(1.0, 2.0)).eval()
+    codes, obs = torch.randint(8, (2, 5, 2)), torch.randn(2, 2)
+    pad = torch.tensor([[True, False, False, False, False], [False] * 5])
+    gl = torch.randn(2, 5) * 10
+    with torch.no_grad():
+        base = model(codes, pad, obs, gl)
+        moved = lambda t, row=1: model(codes, pad, obs, gl + 5.0 * (torch.arange(5) == t) * (
+            torch.arange(2) == row)[:, None])  # fmt: skip
+        for t in (3, 4):  # the current and the next token's G^(L) are never read
+            torch.testing.assert_close(moved(t), base)
+        torch.testing.assert_close(moved(0, row=0), base)  # a pad's
+        for t in range(3):  # a context token's moves exactly the positions after it
+            diff = (moved(t) - base).abs().amax((-1, -2))
+            assert (diff[1, t + 1 :] > 0).all() and (diff[1, : t + 1] == 0).all()
+            assert (diff[0] == 0).all()
+        back = prior.load(model.checkpoint(), expect=cfg).eval()
+        torch.testing.assert_close(back(codes, pad, obs, gl), base)
+    with pytest.raises(ValueError, match="pass gl"):
+        model(codes, pad, obs)
+    np.testing.assert_allclose(prior.return_stats(np.array([-np.e + 1, np.e - 1])), (0.0, 1.0))
+
+
+@pytest.mark.parametrize("context_returns", [False, True])
+def test_latent_model_cached_queries_match_full_passes(context_returns):
     torch.manual_seed(0)
     model = tiny_latent_model(
+        context_returns=context_returns,
         obs_dim=2,
         act_dim=2,
         macro_len=2,
@@ -228,7 +257,8 @@ def test_latent_model_cached_queries_match_full_passes():
     P, S, n = 3, 4, 2
     obs, ctx = torch.randn(P, 2), torch.randint(8, (P, 3, 2))
     pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
-    node = model.node(obs, ctx, pad)
+    gl = torch.randn(P, 3)
+    node = model.node(obs, ctx, pad, gl)
     stacks = torch.randint(8, (P, S, 2))
     outcomes = torch.randint(8, (P, S, n, 2))
     GL = model.current_return(node, stacks)
@@ -249,8 +279,22 @@ def test_latent_model_cached_queries_match_full_passes():
                 )
     u = torch.rand(P, S, n, 2, generator=torch.Generator().manual_seed(0))
     out = model.sample_outcomes(node, stacks, n, u, 1.0, 1.0)
-    _, cache = pr.context_state(obs, ctx, pad)
+    _, cache = pr.context_state(obs, ctx, pad, gl)
     for s in range(S):
         h = pr.next_state(cache, stacks[:, s], obs)
         ref, _ = pr.sample_from(h, n, 1, 1.0, 1.0, u[:, s])
         assert torch.equal(out[:, s], ref)
+
+
+def test_latent_model_without_the_rewards_reads_its_own_reconstruction():
+    """A ``context_returns`` node without ``gl`` (the benches' calls) uses the decoder's G^(L)
+    of the context codes."""
+    torch.manual_seed(0)
+    kw = dict(obs_dim=2, act_dim=2, macro_len=2, context_len=3, depth=2, codebook_size=8)
+    model = tiny_latent_model(context_returns=True, **kw)
+    obs, ctx = torch.randn(3, 2), torch.randint(8, (3, 3, 2))
+    pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
+    own = model.rq.fields(model.rq.decode(ctx, pad, obs)[0])["GL"]
+    h = lambda gl=None: model.node(obs, ctx, pad, gl)["h"]
+    torch.testing.assert_close(h(), h(own))
+    assert not torch.allclose(h(), h(own + 3))

@@ -21,13 +21,13 @@ import train
 class MLPPrior(prior.Prior):
     """h_t = MLP([e_{t-c}, ..., e_{t-1}, obs]): no attention, a fixed window of c stacks."""
 
-    def __init__(self, cfg: prior.PriorConfig, obs_mean=None, obs_std=None):
-        super().__init__(cfg, obs_mean, obs_std)
+    def __init__(self, cfg: prior.PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0)):
+        super().__init__(cfg, obs_mean, obs_std, gl_stats)
         del self.trunk
         w, c = cfg.width, cfg.context_len
         self.mlp = nn.Sequential(nn.Linear((c + 1) * w, 2 * w), nn.GELU(), nn.Linear(2 * w, w))
 
-    def trunk_states(self, codes, pad, obs, past=None, start: int = 0, first: bool = True):
+    def trunk_states(self, codes, pad, obs, past=None, start=0, first=True, gl=None):
         B, c = codes.shape[0], self.cfg.context_len
         e = torch.where(pad.unsqueeze(-1), self.pad, self.code_emb(codes).sum(-2))
         if first:
@@ -54,7 +54,7 @@ def test_an_mlp_prior_trains_and_plans_through_the_same_entry_points(
     tmp_path,
     monkeypatch,
 ):
-    monkeypatch.setattr(prior, "build", lambda cfg, m=None, s=None: MLPPrior(cfg, m, s))
+    monkeypatch.setattr(prior, "build", lambda cfg, *stats: MLPPrior(cfg, *stats))
     monkeypatch.setattr(prior, "load", lambda ck, expect=None: MLPPrior.from_checkpoint(ck, expect))
     run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--eval.regimes", "0")))[0]
     loaded = config.load_run(run)

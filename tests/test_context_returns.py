@@ -1,0 +1,71 @@
+"""The context hears the reward (DESIGN.md "The context's rewards"): on data where a hidden
+goal shows only in the rewards, and only in small rewards beside large uninformative bonuses
+(pen's case), a prior that reads the context's G^(L) (``context_returns``) picks the
+macro-action of the goal the rewards reveal; the paper's prior, which sees the context only
+through its codes, plays a coin flip."""
+
+import dataclasses
+import shutil
+
+import numpy as np
+import torch
+
+import config
+import data
+import train
+from synthetic import reward_goal_episodes
+
+SWITCH = 4  # the step from which the actions follow the goal
+
+
+def greedy_sign(run: config.Run, episodes) -> np.ndarray:
+    """Sign of the first action of the prior's greedy stack (what H = 0 plays) at the switch,
+    from the agent's inputs: the context's codes and real G^(L), the current observation."""
+    model, c = run.model, run.cfg.context_len
+    s = data.ChunkSampler(episodes, run.cfg.macro_len, c, run.cfg.gamma, run.norm)
+    ch = s.chunk_at(np.arange(len(episodes)), np.full(len(episodes), SWITCH))
+    gl = torch.as_tensor(run.norm.unnormalize(ch.tokens[:, :c, data.GL_IDX].numpy(), 1, 2))
+    codes = model.rq.encode(ch.tokens[:, :c], ch.pad[:, :c])
+    obs = torch.as_tensor(np.stack([e.observations[SWITCH] for e in episodes]))
+    node = model.node(obs, codes, ch.pad[:, :c], gl)
+    return np.sign(model.macro_action(node, model.greedy(node))[:, 0, 0].numpy())
+
+
+def follows_the_rewards(run_dir) -> tuple[float, float]:
+    """Share of held-out episodes whose greedy action has the sign of the goal the context's
+    rewards say: as recorded, and with the goal-bearing rewards negated (the same actions,
+    observations and bonuses), over the contexts where some token has no bonus at all."""
+    run = config.load_run(run_dir)
+    eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3)
+    L = run.cfg.macro_len
+    clean = np.array([not b[:SWITCH].reshape(-1, L).any(1).all() for b in bonus])
+    flipped = [dataclasses.replace(e, rewards=np.where(b, e.rewards, -e.rewards))
+               for e, b in zip(eps, bonus)]  # fmt: skip
+    g = np.array([e.regime for e in eps])
+    a, a_flipped = greedy_sign(run, eps), greedy_sign(run, flipped)
+    return float(np.mean((a == g)[clean])), float(np.mean((a_flipped == -g)[clean]))
+
+
+def test_the_prior_hears_the_reward_only_with_context_returns(tmp_path):
+    episodes, _ = reward_goal_episodes(obs_dim=3)
+    base = config.preset_config("tiny", "hopper")
+    cfg = dataclasses.replace(
+        base,
+        macro_len=2,
+        context_len=2,
+        run_dir=str(tmp_path),
+        stage1=config.StageConfig(steps=300, batch_size=64, lr=1e-3, warmup=20),
+        stage2=config.StageConfig(steps=700, batch_size=64, lr=5e-3, warmup=20),
+        val_every=10**6,
+        ckpt_every=10**6,
+    )
+    plain = train.fit(cfg, episodes)
+    # the same stage 1 (copied), a prior that reads the context's rewards
+    hears = tmp_path / "hears"
+    hears.mkdir()
+    shutil.copy(plain / "rqvae.pt", hears / "rqvae.pt")
+    prior_cfg = dataclasses.replace(cfg.prior, context_returns=True)
+    train.fit(dataclasses.replace(cfg, prior=prior_cfg, resume=str(hears)), episodes)
+    with_it, without = follows_the_rewards(hears), follows_the_rewards(plain)
+    assert min(with_it) > 0.85, with_it
+    assert max(abs(x - 0.5) for x in without) < 0.1, without
