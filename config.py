@@ -68,6 +68,9 @@ class EvalSettings:
     """Cut episodes at this many steps (0 = the env's horizon)."""
     replan_every: int = 0
     """Primitive steps executed per decision (0 = L, the whole macro-action)."""
+    masked: bool = False
+    """Mask the env's observations (App. "Adroit as a POMDP") for a run trained without the
+    mask: what a model that never needed its history keeps when the goal is hidden."""
 
 
 DERIVED = {

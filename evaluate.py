@@ -166,11 +166,13 @@ def run_episodes(
     desc: str = "episodes",
     render_every: int = 0,
     render_size: int = 256,
+    masked: bool = False,
 ) -> dict:
     """One episode per (regime, seed) slot, all at once.
     -> returns, lengths, falls (terminated episodes), success (Adroit), decision times; with
     ``render_every`` > 0 also ``frames``: per slot a list of ``(t, (size, size, 3) uint8)``,
-    the state after step t, every ``render_every`` steps and at the episode's last step."""
+    the state after step t, every ``render_every`` steps and at the episode's last step.
+    ``masked``: the POMDP mask on the env's observations even if the run was trained without."""
     cfg = run.cfg
     L, name = cfg.macro_len, cfg.env
     T = max_steps or envs.get_spec(name).max_steps
@@ -178,7 +180,7 @@ def run_episodes(
     if not 1 <= every <= L:
         raise ValueError(f"--replan-every must be in 1..{L} (the macro length), got {every}")
     envs.check_obs_dim(name, cfg.rqvae.obs_dim, "the checkpoint")
-    batch = envs.EnvBatch(name, regimes, cfg.pomdp, render_size if render_every else 0)
+    batch = envs.EnvBatch(name, regimes, cfg.pomdp or masked, render_size if render_every else 0)
     hist = History.start(batch, seeds, T, L)
     frames = [[] for _ in range(batch.num)]
     if render_every:
@@ -284,7 +286,8 @@ def evaluate_clone(run: config.Run, slots, seeds, settings: EvalSettings, key, p
     t0 = time.time()
     act = lambda obs: pi(torch.as_tensor(obs, dtype=torch.float32)).numpy()
     with torch.no_grad():
-        ep = policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, run.cfg.pomdp)
+        masked = run.cfg.pomdp or settings.masked
+        ep = policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, masked)
     res = episode_record(run.cfg.env, slots, ep, record, prov, time.time() - t0)
     print(f"[{BC}] mean normalized score {res['mean']:.1f} (the memoryless clone)")
     return res
@@ -370,6 +373,8 @@ def evaluate(
     labels = list(compare) or ["default"]
     key = {"slots": slots, "seeds": seeds, "max_steps": settings.max_steps,
            "replan_every": settings.replan_every}  # fmt: skip
+    if settings.masked and not run.cfg.pomdp:  # (the env refuses a mask it does not have)
+        key["masked"] = True
     results = {"env": name, "run": str(run_dir), "regimes": regimes, "slots": slots,
                "episodes_key": key, "settings": {}}  # fmt: skip
     prov = provenance(run_dir)
@@ -389,9 +394,8 @@ def evaluate(
         if stale:
             print(f"[{label}] {stale}; evaluating again")
         t0 = time.time()
-        ep = run_episodes(
-            run, slots, seeds, pcfg, settings.max_steps, settings.replan_every, desc=label
-        )
+        ep = run_episodes(run, slots, seeds, pcfg, settings.max_steps, settings.replan_every,
+                          desc=label, masked=settings.masked)  # fmt: skip
         res = episode_record(name, slots, ep, dataclasses.asdict(pcfg), prov, time.time() - t0)
         dt = np.array(ep["decision_seconds"])
         res.update(
@@ -511,9 +515,9 @@ def frame_strip(rows, path: Path, title: str, columns: int = 8) -> None:
 
 
 def results_dir(run_dir, settings: EvalSettings, sub: str = "") -> Path:
-    """``<run>/eval[/sub]``, in ``seed<N>/`` for another episode set (``--eval.seed N``), so
-    that it never overwrites the results of seed 0."""
-    out = Path(run_dir) / "eval" / sub
+    """``<run>/eval[/masked][/sub]``, in ``seed<N>/`` for another episode set (``--eval.seed
+    N``), so that it never overwrites the results of seed 0."""
+    out = Path(run_dir) / "eval" / ("masked" if settings.masked else "") / sub
     return out / f"seed{settings.seed}" if settings.seed else out
 
 

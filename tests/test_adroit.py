@@ -1,5 +1,6 @@
 """Adroit from the committed DAPG policies: expert / cloned / human data, presets, one command."""
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -99,13 +100,30 @@ def collect_keep(cfg):
     return mcts.keep_count(cfg.planner.n_coarse * cfg.planner.n_completions, cfg.planner.keep_frac)
 
 
-def test_one_command_builds_pen_expert_trains_and_scores(tmp_path):
+def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     args = ["--env", "pen", "--preset", "tiny", "--dataset", "expert", "--data-size", "300",
             "--data-dir", str(tmp_path / "data"), "--run-dir", str(tmp_path / "runs")]  # fmt: skip
     run = train.main(train.parse(args))[0]
     res = json.loads((run / "eval/results.json").read_text())
     assert 0.0 <= res["settings"]["default"]["success_rate"] <= 1.0
     assert (tmp_path / "data" / data.local_id("pen", "expert", 300) / "stats.json").is_file()
+    # the fully observed run in the masked env: the agent sees zeros where the mask is
+    seen = []
+    decide = evaluate.decide
+    monkeypatch.setattr(evaluate, "decide", lambda run, hist, live, t, *a: (
+        seen.append(hist.obs[live, t].copy()), decide(run, hist, live, t, *a))[1])  # fmt: skip
+    settings = config.EvalSettings(episodes=2, max_steps=6, masked=True)
+    out = evaluate.evaluate(run, settings, compare=["tree_depth=0", evaluate.BC])
+    mask = list(envs.get_spec("pen").pomdp_mask)
+    assert seen and all((o[:, mask] == 0).all() for o in seen)
+    assert (
+        out["episodes_key"]["masked"] and (run / "eval/masked/compare__tree_depth-0__bc").is_dir()
+    )
+    seen.clear()  # the unmasked evaluation of the same episodes is another one
+    plain = evaluate.evaluate(
+        run, dataclasses.replace(settings, masked=False), compare=["tree_depth=0"]
+    )
+    assert "masked" not in plain["episodes_key"] and not all((o[:, mask] == 0).all() for o in seen)
 
 
 def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path, monkeypatch):
