@@ -17,8 +17,9 @@ read only by a ``context_returns`` prior), the state that picks the stack the ag
     read-out of the data itself finds.
 (b) **Sensitivity.** The KL divergence of the prior's depth-1 distribution, and the share of
     chunks whose greedy depth-1 code changes, when every context token's G^(L) is shifted by
-    ``--shift`` of its spread in the data (then re-encoded), against the same shift of the
-    context tokens' observations.
+    ``--shift`` of its spread in the data (or ``--gl-shift`` in env units; then re-encoded,
+    and read raw by a ``context_returns`` prior), against the same shift of the context
+    tokens' observations.
 
 Writes ``<run>/eval/probe/probe.{json,md}``.
 """
@@ -47,6 +48,9 @@ class ProbeConfig:
     """Held-out chunks (half fit the probe, half score it)."""
     shift: float = 1.0
     """The sensitivity's shift, in stds of the field in the data (normalized units)."""
+    gl_shift: float = 0.0
+    """The G^(L) shift in env units instead (0: ``shift`` stds), e.g. what the hidden variable
+    moves a macro-step's reward by (pen: its goal term is within +-1 per step, so about 3)."""
     ridge: float = 1e-2
     """Ridge penalty per chunk of the probe (on standardized states)."""
     threads: int = 1
@@ -129,9 +133,11 @@ def main(args: ProbeConfig) -> dict:
         "the raw tokens (context + current), no model": ridge_r2(raw, target, args.ridge),
     }
     lay = cfg.rqvae.layout
+    gl_std = float(run.norm.std[lay.GL])
+    gl_shift = args.gl_shift / gl_std if args.gl_shift else args.shift
     sens = {
-        f"context G^(L) + {args.shift:g} std": sensitivity(
-            run, ch, slice(lay.GL, lay.GL + 1), args.shift
+        f"context G^(L) + {gl_shift:.3g} std ({gl_shift * gl_std:.3g} env units)": sensitivity(
+            run, ch, slice(lay.GL, lay.GL + 1), gl_shift
         ),
         f"context observations + {args.shift:g} std": sensitivity(run, ch, lay.obs, args.shift),
     }
