@@ -395,13 +395,17 @@ class Run:
 
 
 def stage_of(ck: dict) -> str:
-    """Which stage a checkpoint holds, from its model config's fields."""
+    """Which stage a checkpoint holds, from its model config's fields: the config class that
+    has all of them and lacks the fewest (a checkpoint older than a field lacks that one;
+    loading fills it with its default)."""
     fields = set(ck.get("model", {}).get("config", {}))
+    best, missing = "an unknown", None
     for what, cls in (("an RQ-VAE (stage 1)", rqvae.RQVAEConfig),
                       ("a prior (stage 2)", prior.PriorConfig)):  # fmt: skip
-        if fields == {f.name for f in dataclasses.fields(cls)}:
-            return what
-    return "an unknown"
+        names = {f.name for f in dataclasses.fields(cls)}
+        if fields and fields <= names and (missing is None or len(names - fields) < missing):
+            best, missing = what, len(names - fields)
+    return best
 
 
 def evaluated_weights(ck: dict) -> dict:
