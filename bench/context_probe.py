@@ -21,7 +21,7 @@ read only by a ``context_returns`` prior), the state that picks the stack the ag
     and read raw by a ``context_returns`` prior), against the same shift of the context
     tokens' observations.
 
-Writes ``<run>/eval/probe/probe.{json,md}``.
+Writes ``<run>/eval/probe[/before<N>]/probe.{json,md}``.
 """
 
 import dataclasses
@@ -51,15 +51,18 @@ class ProbeConfig:
     gl_shift: float = 0.0
     """The G^(L) shift in env units instead (0: ``shift`` stds), e.g. what the hidden variable
     moves a macro-step's reward by (pen: its goal term is within +-1 per step, so about 3)."""
+    before: int = 0
+    """Only chunks whose current step is below this (0: all), e.g. pen's first steps, before
+    the pen is turned to the goal and the observation shows where the goal is."""
     ridge: float = 1e-2
     """Ridge penalty per chunk of the probe (on standardized states)."""
     threads: int = 1
 
 
-def held_out_chunks(cfg: config.TrainConfig, norm, n: int):
-    """n chunks of the run's validation episodes (as the run normalizes them) and the hidden
-    variable of each, ``(n, k)``: the regime, or on a POMDP run the masked channels of the
-    unmasked current observation."""
+def held_out_chunks(cfg: config.TrainConfig, norm, n: int, before: int = 0):
+    """n chunks of the run's validation episodes (as the run normalizes them; with ``before``
+    only those whose current step is below it) and the hidden variable of each, ``(n, k)``:
+    the regime, or on a POMDP run the masked channels of the unmasked current observation."""
     plain = config.load_episodes(dataclasses.replace(cfg, pomdp=False))
     _, val = data.split_episodes(plain, cfg.val_frac, cfg.seed)
     mask = list(envs.get_spec(cfg.env).pomdp_mask) if cfg.pomdp else []
@@ -67,7 +70,12 @@ def held_out_chunks(cfg: config.TrainConfig, norm, n: int):
             for e in val] if cfg.pomdp else val  # fmt: skip
     sampler = data.ChunkSampler(seen, cfg.macro_len, cfg.context_len, cfg.gamma, norm,
                                 cfg.absorbing)  # fmt: skip
-    idx = sampler.sample_index(n, np.random.default_rng(12345))
+    rng = np.random.default_rng(12345)
+    if before:
+        early = np.flatnonzero(sampler.t_of_step < before)
+        idx = early[rng.integers(0, len(early), n)]
+    else:
+        idx = sampler.sample_index(n, rng)
     ch = sampler.chunk_of(idx)
     if cfg.pomdp:  # the current observation's hidden channels, from the unmasked episodes
         ep, t = sampler.ep_of_step[idx], sampler.t_of_step[idx]
@@ -79,20 +87,25 @@ def held_out_chunks(cfg: config.TrainConfig, norm, n: int):
 
 
 @torch.no_grad()
-def prior_state(run: config.Run, tokens, pad, blank: bool = False) -> torch.Tensor:
-    """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)``."""
+def prior_state(run: config.Run, tokens, pad, blank: bool = False, own_gl: bool = False):
+    """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)``;
+    ``own_gl``: a ``context_returns`` prior reads the G^(L) its codes reconstruct instead of
+    the real ones (what the raw rewards add beyond the codes)."""
     rq, pr, c = run.model.rq, run.model.prior, run.cfg.context_len
     lay = run.cfg.rqvae.layout
     ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
     codes = rq.encode(tokens[:, :c], ctx_pad)
     mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
+    obs = tokens[:, c, lay.obs] * std + mean
     gl = torch.as_tensor(run.norm.unnormalize(tokens[:, :c, data.GL_IDX].numpy(), 1, 2))
-    h, _ = pr.context_state(tokens[:, c, lay.obs] * std + mean, codes, ctx_pad, gl)
-    return h
+    if own_gl:
+        gl = rq.fields(rq.decode(codes, ctx_pad, obs)[0])["GL"]
+    return pr.context_state(obs, codes, ctx_pad, gl)[0]
 
 
-def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float) -> float:
-    """R^2 (mean over targets) of a ridge fit on the first half of the rows, on the second."""
+def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float, per_target: bool = False):
+    """R^2 of a ridge fit on the first half of the rows, on the second: the mean over the
+    targets (columns of y), or with ``per_target`` each target's ``(k,)``."""
     n = len(x) // 2
     mu, sd = x[:n].mean(0), x[:n].std(0) + 1e-8
     X = np.c_[(x - mu) / sd, np.ones(len(x))]
@@ -100,7 +113,8 @@ def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float) -> float:
     w = np.linalg.solve(A, X[:n].T @ y[:n])
     resid = ((X[n:] @ w - y[n:]) ** 2).sum(0)
     total = ((y[n:] - y[:n].mean(0)) ** 2).sum(0)
-    return float(np.mean(1 - resid / np.maximum(total, 1e-12)))
+    r2 = 1 - resid / np.maximum(total, 1e-12)
+    return r2 if per_target else float(np.mean(r2))
 
 
 @torch.no_grad()
@@ -122,16 +136,19 @@ def main(args: ProbeConfig) -> dict:
     torch.set_num_threads(args.threads)
     run = config.load_run(args.checkpoint)
     cfg = run.cfg
-    ch, target, names = held_out_chunks(cfg, run.norm, args.chunks)
+    ch, target, names = held_out_chunks(cfg, run.norm, args.chunks, args.before)
     c = cfg.context_len
     raw = ch.tokens[:, : c + 1].flatten(1).numpy()  # what the data itself holds
-    r2 = {
-        "full context": ridge_r2(prior_state(run, ch.tokens, ch.pad).numpy(), target, args.ridge),
-        "context blanked": ridge_r2(
-            prior_state(run, ch.tokens, ch.pad, blank=True).numpy(), target, args.ridge
-        ),
-        "the raw tokens (context + current), no model": ridge_r2(raw, target, args.ridge),
+    states = {
+        "full context": prior_state(run, ch.tokens, ch.pad).numpy(),
+        "context blanked": prior_state(run, ch.tokens, ch.pad, blank=True).numpy(),
+        "the raw tokens (context + current), no model": raw,
     }
+    if run.model.prior.cfg.context_returns:
+        own = prior_state(run, ch.tokens, ch.pad, own_gl=True).numpy()
+        states = {"full context, G^(L) as its codes reconstruct it": own, **states}
+    per = {k: ridge_r2(x, target, args.ridge, per_target=True) for k, x in states.items()}
+    r2 = {k: float(v.mean()) for k, v in per.items()}
     lay = cfg.rqvae.layout
     gl_std = float(run.norm.std[lay.GL])
     gl_shift = args.gl_shift / gl_std if args.gl_shift else args.shift
@@ -142,16 +159,23 @@ def main(args: ProbeConfig) -> dict:
         f"context observations + {args.shift:g} std": sensitivity(run, ch, lay.obs, args.shift),
     }
     md = [f"# Context probe: {args.checkpoint}", "",
-          f"{args.chunks} held-out chunks; hidden variable: {', '.join(names)}.", "",
-          "| prior state from | probe R^2 (held-out half) |", "|---|---|"]  # fmt: skip
-    md += [f"| {k} | {v:.3f} |" for k, v in r2.items()]
+          f"{args.chunks} held-out chunks"
+          + (f" (current step < {args.before})" if args.before else "")
+          + f"; hidden variable: {', '.join(names)}.", "",
+          "Probe R^2 on the held-out half, per hidden variable and their mean:", "",
+          "| prior state from | " + " | ".join(names) + " | mean |",
+          "|---|" + "---|" * (len(names) + 1)]  # fmt: skip
+    md += [f"| {k} | " + " | ".join(f"{x:.3f}" for x in per[k]) + f" | {r2[k]:.3f} |" for k in r2]
     md += ["", "| context change | KL of the depth-1 distribution (nats) | greedy code changed |",
            "|---|---|---|"]  # fmt: skip
     md += [f"| {k} | {v['kl']:.4f} | {100 * v['greedy_changed']:.1f} % |" for k, v in sens.items()]
     text = "\n".join(md) + "\n"
     print(text)
     out = Path(args.checkpoint) / "eval" / "probe"
-    res = {"hidden": names, "r2": r2, "sensitivity": sens, "chunks": args.chunks}
+    out = out / f"before{args.before}" if args.before else out
+    per_target = {k: dict(zip(names, map(float, v))) for k, v in per.items()}
+    res = {"hidden": names, "before": args.before, "r2": r2, "r2_per_target": per_target,
+           "sensitivity": sens, "chunks": args.chunks}  # fmt: skip
     data.atomic_write_text(out / "probe.json", json.dumps(res, indent=1))
     data.atomic_write_text(out / "probe.md", text)
     print(f"wrote {out}/probe.json, probe.md")

@@ -219,6 +219,9 @@ def test_context_probe_measures_what_the_context_adds(tiny_run):
     assert cp.ridge_r2(x, x @ [[1.0], [2.0], [0.0]], 1e-6) == pytest.approx(1.0, abs=1e-4)
     assert cp.ridge_r2(x, np.random.default_rng(1).normal(size=(400, 1)), 1e-6) < 0.1
     assert (tiny_run / "eval/probe/probe.md").is_file()
+    L, c = run.cfg.macro_len, run.cfg.context_len
+    early, _, _ = cp.held_out_chunks(run.cfg, run.norm, 32, before=L)  # no real context yet
+    assert early.pad[:, :c].all() and not early.pad[:, c].any() and not ch.pad[:, :c].all()
     res = cp.main(cp.ProbeConfig(str(tiny_run), chunks=32, gl_shift=2.0, threads=1))
     gl_std = float(run.norm.std[run.cfg.rqvae.layout.GL])
     assert f"context G^(L) + {2.0 / gl_std:.3g} std (2 env units)" in res["sensitivity"]
