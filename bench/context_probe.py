@@ -13,8 +13,8 @@ read only by a ``context_returns`` prior), the state that picks the stack the ag
     goal), read from the unmasked data -- fitted on half the chunks, R^2 on the other half;
     and the same with the context blanked (every context token a pad, as at an episode's
     start), so that the difference is what the history adds beyond the current observation;
-    and the same probe on the raw normalized tokens (context and current), what a linear
-    read-out of the data itself finds.
+    and the same probe on the raw normalized inputs (the context tokens and the current
+    observation), what a linear read-out of the agent's inputs finds.
 (b) **Sensitivity.** The KL divergence of the prior's depth-1 distribution, and the share of
     chunks whose greedy depth-1 code changes, when every context token's G^(L) is shifted by
     ``--shift`` of its spread in the data (or ``--gl-shift`` in env units; then re-encoded,
@@ -138,18 +138,20 @@ def main(args: ProbeConfig) -> dict:
     cfg = run.cfg
     ch, target, names = held_out_chunks(cfg, run.norm, args.chunks, args.before)
     c = cfg.context_len
-    raw = ch.tokens[:, : c + 1].flatten(1).numpy()  # what the data itself holds
+    lay = cfg.rqvae.layout
+    # what the agent's inputs hold: the context tokens and the current observation (not the
+    # current token's action or G^(L): the data's own answer)
+    raw = np.c_[ch.tokens[:, :c].flatten(1).numpy(), ch.tokens[:, c, lay.obs].numpy()]
     states = {
         "full context": prior_state(run, ch.tokens, ch.pad).numpy(),
         "context blanked": prior_state(run, ch.tokens, ch.pad, blank=True).numpy(),
-        "the raw tokens (context + current), no model": raw,
+        "the raw inputs (context tokens + current observation), no model": raw,
     }
     if run.model.prior.cfg.context_returns:
         own = prior_state(run, ch.tokens, ch.pad, own_gl=True).numpy()
         states = {"full context, G^(L) as its codes reconstruct it": own, **states}
     per = {k: ridge_r2(x, target, args.ridge, per_target=True) for k, x in states.items()}
     r2 = {k: float(v.mean()) for k, v in per.items()}
-    lay = cfg.rqvae.layout
     gl_std = float(run.norm.std[lay.GL])
     gl_shift = args.gl_shift / gl_std if args.gl_shift else args.shift
     sens = {
