@@ -124,6 +124,21 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
         run, dataclasses.replace(settings, masked=False), compare=["tree_depth=0"]
     )
     assert "masked" not in plain["episodes_key"] and not all((o[:, mask] == 0).all() for o in seen)
+    # does any history help: a clone with the last steps against the memoryless one
+    spec = importlib.util.spec_from_file_location("hc", ROOT / "bench/history_clone.py")
+    hc = importlib.util.module_from_spec(spec)
+    sys.modules["hc"] = hc
+    spec.loader.exec_module(hc)
+    res = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20))
+    assert set(res["scores"]) == {"memoryless", "history 2"}
+    assert all(len(v) == 2 and np.isfinite(v).all() for v in res["scores"].values())
+    eps = data.load_dataset("expert", "pen", str(tmp_path / "data"), 300)
+    e = eps[0]
+    feats = hc.history_episodes([e], 2)[0].observations  # the training features
+    o, a, r = e.observations[None], e.actions[None], e.rewards[None].astype(np.float32)
+    for t in (0, 1, 5):  # ... are what the rollout builds from its logs
+        np.testing.assert_allclose(feats[t], hc.stack_history(o, a, r, t, 2)[0], rtol=1e-6)
+    assert feats.shape[1] == 45 + 2 * (45 + 24 + 1) and (feats[0, 45:] == 0).all()
 
 
 def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path, monkeypatch):

@@ -1,0 +1,139 @@
+"""Does any history help on this data? A behaviour clone that sees the last k steps against
+the memoryless one (a diagnostic, not a test).
+
+    python bench/history_clone.py --checkpoint runs/<run> [--history 18] [--episodes 50]
+
+Both clones are the same MLP (``collect.fit_clone``, ``evaluate.BC_STEPS`` Adam steps) fitted
+to the run's own training episodes (POMDP-masked as the run is). The history clone's input is
+the current observation and, for each of the last ``--history`` steps, that step's
+observation, action and reward (zeros before the episode start): the agent's context window
+(c L steps) without the codes. Both act every step on the run's evaluation episodes (episode
+set ``--eval-seed``, as ``evaluate.py`` seeds them), paired. If the history clone does not
+beat the memoryless one, the data itself gives a memory no use on these episodes, and an
+in-context planner has nothing to infer that the current observation does not say.
+
+Shapes: ``k`` history steps, ``R`` episodes, ``o`` / ``a`` observation / action sizes;
+features ``o + k (o + a + 1)``.
+
+Writes ``<run>/eval/history_clone/results.{json,md}``.
+"""
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import collect  # noqa: E402
+import config  # noqa: E402
+import data  # noqa: E402
+import envs  # noqa: E402
+import evaluate  # noqa: E402
+
+
+@dataclass
+class HistoryConfig:
+    checkpoint: str
+    """Run directory written by train.py (its data, seed, POMDP flag and split are used)."""
+    history: int = 18
+    """k: past steps the history clone sees (the agent's context: c L = 18)."""
+    episodes: int = 50
+    eval_seed: int = 0
+    steps: int = evaluate.BC_STEPS
+    threads: int = 1
+
+
+def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t: int, k: int):
+    """Features at step t of R episodes with logs obs ``(R, T+1, o)``, act ``(R, T, a)``, rew
+    ``(R, T)`` -> ``(R, o + k (o + a + 1))``: o_t, then (o, a, r) of steps t-1 .. t-k, zero
+    before the start."""
+    R = obs.shape[0]
+    parts = [obs[:, t]]
+    for j in range(1, k + 1):
+        s = t - j
+        if s < 0:
+            parts.append(np.zeros((R, obs.shape[2] + act.shape[2] + 1), np.float32))
+        else:
+            parts.append(np.c_[obs[:, s], act[:, s], rew[:, s, None]])
+    return np.concatenate(parts, -1).astype(np.float32)
+
+
+def history_episodes(episodes: list[data.Episode], k: int) -> list[data.Episode]:
+    """Episodes whose observations are the ``stack_history`` features at every step
+    (``fit_clone``'s input), built with shifted copies of each episode's logs."""
+    out = []
+    for e in episodes:
+        T, n = len(e.actions), len(e.actions) + 1
+        pad = lambda x: np.concatenate([np.zeros((k, *x.shape[1:]), np.float32), x])
+        O, A = pad(e.observations.astype(np.float32)), pad(e.actions.astype(np.float32))
+        Rw = pad(e.rewards.astype(np.float32)[:, None])
+        past = [np.c_[O[k - j : k - j + n], A[k - j : k - j + n], Rw[k - j : k - j + n]]
+                for j in range(1, k + 1) if T]  # fmt: skip
+        feats = np.concatenate([e.observations.astype(np.float32), *past], -1)
+        out.append(dataclasses.replace(e, observations=feats))
+    return out
+
+
+@torch.no_grad()
+def rollout(name: str, pi, seeds, k: int, pomdp: bool) -> np.ndarray:
+    """The clone's mean action every step on the episodes ``seeds`` -> returns ``(R,)``."""
+    spec = envs.get_spec(name)
+    batch = envs.EnvBatch(name, [0.0] * len(seeds), pomdp)
+    T = spec.max_steps
+    obs = np.zeros((len(seeds), T + 1, spec.obs_dim), np.float32)
+    act = np.zeros((len(seeds), T, spec.act_dim), np.float32)
+    rew = np.zeros((len(seeds), T), np.float32)
+    obs[:, 0] = batch.reset(seeds)
+    for t in range(T):
+        x = stack_history(obs, act, rew, t, k) if k else obs[:, t]
+        a = np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0)
+        running = ~batch.done
+        o, r, _, _ = batch.step(a)
+        act[running, t], rew[running, t], obs[:, t + 1] = a[running], r[running], o
+        if batch.done.all():
+            break
+    batch.close()
+    return rew.sum(1).astype(np.float64)
+
+
+def main(args: HistoryConfig) -> dict:
+    torch.set_num_threads(args.threads)
+    cfg = config.load_config(args.checkpoint)
+    if cfg.env not in envs.ADROIT:
+        raise ValueError(f"{cfg.env}: this diagnostic is for the Adroit POMDP runs")
+    train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
+    seeds = evaluate.episode_seeds(args.eval_seed, args.episodes)
+    scores = {}
+    for label, k in (("memoryless", 0), (f"history {args.history}", args.history)):
+        pi = collect.fit_clone(history_episodes(train_eps, k), args.steps, cfg.seed).eval()
+        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp)
+        scores[label] = envs.normalized_score(cfg.env, returns)
+        print(f"[{label}] mean normalized score {scores[label].mean():.1f}")
+    (a, x), (b, y) = scores.items()
+    d = y - x
+    md = [f"# History clone: {args.checkpoint}", "",
+          f"{args.episodes} paired episodes (set {args.eval_seed}), {args.steps} Adam steps "
+          f"per clone, POMDP {cfg.pomdp}.", "", "| clone | score | vs memoryless |",
+          "|---|---|---|", f"| {a} | {x.mean():.1f} ± {evaluate.standard_error(x):.1f} | |",
+          f"| {b} | {y.mean():.1f} ± {evaluate.standard_error(y):.1f} | "
+          f"{d.mean():+.1f} ± {evaluate.standard_error(d):.1f} |"]  # fmt: skip
+    text = "\n".join(md) + "\n"
+    print(text)
+    out = Path(args.checkpoint) / "eval" / "history_clone"
+    res = {"seeds": seeds, "history": args.history, "steps": args.steps,
+           "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
+    data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
+    data.atomic_write_text(out / "results.md", text)
+    return res
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(HistoryConfig))
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"error: {e}")
