@@ -15,7 +15,7 @@ in-context planner has nothing to infer that the current observation does not sa
 Shapes: ``k`` history steps, ``R`` episodes, ``o`` / ``a`` observation / action sizes;
 features ``o + k (o + a + 1)``.
 
-Writes ``<run>/eval/history_clone/results.{json,md}``.
+Writes ``<run>/eval/history_clone[_no_rewards]/results.{json,md}``.
 """
 
 import dataclasses
@@ -43,6 +43,9 @@ class HistoryConfig:
     history: int = 18
     """k: past steps the history clone sees (the agent's context: c L = 18)."""
     episodes: int = 50
+    rewards: bool = True
+    """The history clone sees the past rewards (--no-rewards: observations and actions only,
+    to tell what the rewards add)."""
     eval_seed: int = 0
     steps: int = evaluate.BC_STEPS
     threads: int = 1
@@ -80,8 +83,9 @@ def history_episodes(episodes: list[data.Episode], k: int) -> list[data.Episode]
 
 
 @torch.no_grad()
-def rollout(name: str, pi, seeds, k: int, pomdp: bool) -> np.ndarray:
-    """The clone's mean action every step on the episodes ``seeds`` -> returns ``(R,)``."""
+def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True) -> np.ndarray:
+    """The clone's mean action every step on the episodes ``seeds`` -> returns ``(R,)``
+    (``rewards`` False: the clone's history holds zeros for the rewards)."""
     spec = envs.get_spec(name)
     batch = envs.EnvBatch(name, [0.0] * len(seeds), pomdp)
     T = spec.max_steps
@@ -90,7 +94,7 @@ def rollout(name: str, pi, seeds, k: int, pomdp: bool) -> np.ndarray:
     rew = np.zeros((len(seeds), T), np.float32)
     obs[:, 0] = batch.reset(seeds)
     for t in range(T):
-        x = stack_history(obs, act, rew, t, k) if k else obs[:, t]
+        x = stack_history(obs, act, rew if rewards else 0 * rew, t, k) if k else obs[:, t]
         a = np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0)
         running = ~batch.done
         o, r, _, _ = batch.step(a)
@@ -109,9 +113,12 @@ def main(args: HistoryConfig) -> dict:
     train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
     seeds = evaluate.episode_seeds(args.eval_seed, args.episodes)
     scores = {}
-    for label, k in (("memoryless", 0), (f"history {args.history}", args.history)):
+    if not args.rewards:  # the past rewards read as zeros, in training and in the rollout
+        train_eps = [dataclasses.replace(e, rewards=np.zeros_like(e.rewards)) for e in train_eps]
+    name = f"history {args.history}" + ("" if args.rewards else ", no rewards")
+    for label, k in (("memoryless", 0), (name, args.history)):
         pi = collect.fit_clone(history_episodes(train_eps, k), args.steps, cfg.seed).eval()
-        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp)
+        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards)
         scores[label] = envs.normalized_score(cfg.env, returns)
         print(f"[{label}] mean normalized score {scores[label].mean():.1f}")
     (a, x), (b, y) = scores.items()
@@ -124,8 +131,10 @@ def main(args: HistoryConfig) -> dict:
           f"{d.mean():+.1f} ± {evaluate.standard_error(d):.1f} |"]  # fmt: skip
     text = "\n".join(md) + "\n"
     print(text)
-    out = Path(args.checkpoint) / "eval" / "history_clone"
-    res = {"seeds": seeds, "history": args.history, "steps": args.steps,
+    out = (
+        Path(args.checkpoint) / "eval" / ("history_clone" + ("" if args.rewards else "_no_rewards"))
+    )
+    res = {"seeds": seeds, "history": args.history, "steps": args.steps, "rewards": args.rewards,
            "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
     data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
     data.atomic_write_text(out / "results.md", text)

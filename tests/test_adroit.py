@@ -131,6 +131,9 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     spec.loader.exec_module(hc)
     res = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20))
     assert set(res["scores"]) == {"memoryless", "history 2"}
+    blind = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20, rewards=False))
+    assert blind["scores"]["memoryless"] == res["scores"]["memoryless"]  # it never saw rewards
+    assert (run / "eval/history_clone_no_rewards/results.md").is_file()
     assert all(len(v) == 2 and np.isfinite(v).all() for v in res["scores"].values())
     eps = data.load_dataset("expert", "pen", str(tmp_path / "data"), 300)
     e = eps[0]
