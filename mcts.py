@@ -237,6 +237,7 @@ def expand_level(
     # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
     u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
     score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
+    own_GL = GL  # a child's context holds its own stack's G^(L), whatever value=blind does
     if cfg.value == "blind":  # a candidate's (G^(L), score) pair goes to a random sibling
         keys = uniforms(shuffle_generators, (W, S)).reshape(P, S).to(dev)
         score, GL = shuffle_within(score, ok, keys), shuffle_within(GL, ok, keys)
@@ -279,7 +280,7 @@ def expand_level(
     )
     child_gl = None  # the path's stacks enter the context with their decoded G^(L)
     if gl is not None:
-        child_gl = torch.cat([gl[:, None, 1:].expand(-1, K, -1), pick(GL).unsqueeze(2)], 2)
+        child_gl = torch.cat([gl[:, None, 1:].expand(-1, K, -1), pick(own_GL).unsqueeze(2)], 2)
         child_gl = child_gl.reshape(R, W * K, c)
     return dict(
         logit=host[..., 0],

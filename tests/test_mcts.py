@@ -84,7 +84,8 @@ def test_node_counts_and_keeping():
     assert (tree.parent[:, tree.level == 2] >= 1).all()
 
 
-def test_the_context_slides_inside_the_tree():
+@pytest.mark.parametrize("value", ["full", "blind"])
+def test_the_context_slides_inside_the_tree(value):
     """A child's context is its parent's shifted by one plus the edge's stack (and its pad
     and the context's G^(L) shifted likewise, the edge's decoded G^(L) appended): (o',
     ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")."""
@@ -93,7 +94,7 @@ def test_the_context_slides_inside_the_tree():
     ctx = torch.randint(0, 50, (R, c, 1))
     pad = torch.tensor([[True, True, False], [False, False, False]])
     gl = torch.randn(R, c)
-    tree = mcts.build_tree(model, torch.zeros(R, 2), ctx, pad, cfg(), gens([0, 1]), gl)
+    tree = mcts.build_tree(model, torch.zeros(R, 2), ctx, pad, cfg(value=value), gens([0, 1]), gl)
     assert len(model.nodes) == 3  # H = 3 levels: the root, then its children, grandchildren
     assert torch.equal(model.nodes[0][2], gl)
     for h in (1, 2):  # the nodes of level h + 1 are the kept children of level h
@@ -112,7 +113,7 @@ def test_the_context_slides_inside_the_tree():
         child_gl = child_gl.reshape(R, -1, c)
         assert torch.equal(child_gl[:, :, :-1], p_gl[:, :, 1:])
         ok = tree.valid[:, tree.level == h]
-        edge_gl = model._v(edges[..., 0])  # the Fake's decoded G^(L) of the edge
+        edge_gl = model._v(edges[..., 0])  # the edge's own decoded G^(L) (blind: not shuffled)
         assert torch.allclose(child_gl[:, :, -1][ok], edge_gl[ok])
 
 
