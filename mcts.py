@@ -157,6 +157,13 @@ def keep_count(n_candidates, keep_frac: float):
     return max(1, math.ceil(x))
 
 
+def slide(x: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """The contexts of each node's kept children, ``x[1:] + [new]``: x ``(P, c, ...)`` per
+    node, new ``(P, K, ...)`` per kept child -> ``(P, K, c, ...)``."""
+    old = x[:, None, 1:].expand(-1, new.shape[1], *[-1] * (x.dim() - 1))
+    return torch.cat([old, new.unsqueeze(2)], 2)
+
+
 def first_occurrence(stacks: torch.Tensor) -> torch.Tensor:
     """stacks ``(P, S, D)`` -> ``(P, S)`` True where a stack did not occur earlier in its row."""
     same = (stacks.unsqueeze(2) == stacks.unsqueeze(1)).all(-1)  # (P, S, S)
@@ -267,21 +274,11 @@ def expand_level(
         .cpu()
         .numpy()
     )  # one device->host copy per level
-    # successor nodes (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")
-    child_ctx = torch.cat(
-        [ctx.reshape(P, 1, c, D)[:, :, 1:].expand(-1, K, -1, -1), kept.unsqueeze(2)], 2
-    )
-    child_pad = torch.cat(
-        [
-            pad.reshape(P, 1, c)[:, :, 1:].expand(-1, K, -1),
-            torch.zeros(P, K, 1, dtype=torch.bool, device=dev),
-        ],
-        2,
-    )
-    child_gl = None  # the path's stacks enter the context with their decoded G^(L)
-    if gl is not None:
-        child_gl = torch.cat([gl[:, None, 1:].expand(-1, K, -1), pick(own_GL).unsqueeze(2)], 2)
-        child_gl = child_gl.reshape(R, W * K, c)
+    # successor nodes (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree");
+    # the kept stack is a real token (no pad) and enters with its decoded G^(L)
+    child_ctx = slide(ctx.reshape(P, c, D), kept)
+    child_pad = slide(pad.reshape(P, c), torch.zeros(P, K, dtype=torch.bool, device=dev))
+    child_gl = None if gl is None else slide(gl, pick(own_GL)).reshape(R, W * K, c)
     return dict(
         logit=host[..., 0],
         GL=host[..., 1],
