@@ -394,7 +394,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     def prior_batch(tokens, pad, valid, codes, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        gl = tokens[..., gl_i] * float(norm.std[gl_i]) + float(norm.mean[gl_i])  # env units
+        gl = norm.unnormalize(tokens[..., gl_i], gl_i, gl_i + 1)  # env units
         return prior.loss(net, codes, pad, obs, valid & ~pad, gl)
 
     def pr_step(net, rng, gen, B):

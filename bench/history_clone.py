@@ -71,12 +71,12 @@ def history_episodes(episodes: list[data.Episode], k: int) -> list[data.Episode]
     (``fit_clone``'s input), built with shifted copies of each episode's logs."""
     out = []
     for e in episodes:
-        T, n = len(e.actions), len(e.actions) + 1
+        n = len(e.observations)
         pad = lambda x: np.concatenate([np.zeros((k, *x.shape[1:]), np.float32), x])
         O, A = pad(e.observations.astype(np.float32)), pad(e.actions.astype(np.float32))
         Rw = pad(e.rewards.astype(np.float32)[:, None])
         past = [np.c_[O[k - j : k - j + n], A[k - j : k - j + n], Rw[k - j : k - j + n]]
-                for j in range(1, k + 1) if T]  # fmt: skip
+                for j in range(1, k + 1)]  # fmt: skip
         feats = np.concatenate([e.observations.astype(np.float32), *past], -1)
         out.append(dataclasses.replace(e, observations=feats))
     return out
@@ -86,23 +86,18 @@ def history_episodes(episodes: list[data.Episode], k: int) -> list[data.Episode]
 def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True) -> np.ndarray:
     """The clone's mean action every step on the episodes ``seeds`` -> returns ``(R,)``
     (``rewards`` False: the clone's history holds zeros for the rewards)."""
-    spec = envs.get_spec(name)
+    T = envs.get_spec(name).max_steps
     batch = envs.EnvBatch(name, [0.0] * len(seeds), pomdp)
-    T = spec.max_steps
-    obs = np.zeros((len(seeds), T + 1, spec.obs_dim), np.float32)
-    act = np.zeros((len(seeds), T, spec.act_dim), np.float32)
-    rew = np.zeros((len(seeds), T), np.float32)
-    obs[:, 0] = batch.reset(seeds)
+    hist = evaluate.History.start(batch, seeds, T, 1)  # the agent's own step logs
+    every = np.arange(len(seeds))
     for t in range(T):
-        x = stack_history(obs, act, rew if rewards else 0 * rew, t, k) if k else obs[:, t]
-        a = np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0)
-        running = ~batch.done
-        o, r, _, _ = batch.step(a)
-        act[running, t], rew[running, t], obs[:, t + 1] = a[running], r[running], o
+        rew = hist.rew if rewards else np.zeros_like(hist.rew)
+        x = stack_history(hist.obs, hist.act, rew, t, k) if k else hist.obs[:, t]
+        hist.step(batch, every, np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0), t)
         if batch.done.all():
             break
     batch.close()
-    return rew.sum(1).astype(np.float64)
+    return hist.rew[:, :T].sum(1)
 
 
 def main(args: HistoryConfig) -> dict:
