@@ -97,7 +97,7 @@ def prior_state(run: config.Run, tokens, pad, blank: bool = False, own_gl: bool 
     codes = rq.encode(tokens[:, :c], ctx_pad)
     mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
     obs = tokens[:, c, lay.obs] * std + mean
-    gl = torch.as_tensor(run.norm.unnormalize(tokens[:, :c, data.GL_IDX].numpy(), 1, 2))
+    gl = run.norm.unnormalize(tokens[:, :c, data.GL_IDX], 1, 2)
     if own_gl:
         gl = rq.fields(rq.decode(codes, ctx_pad, obs)[0])["GL"]
     return pr.context_state(obs, codes, ctx_pad, gl)[0]

@@ -24,7 +24,7 @@ def greedy_sign(run: config.Run, episodes) -> np.ndarray:
     model, c = run.model, run.cfg.context_len
     s = data.ChunkSampler(episodes, run.cfg.macro_len, c, run.cfg.gamma, run.norm)
     ch = s.chunk_at(np.arange(len(episodes)), np.full(len(episodes), SWITCH))
-    gl = torch.as_tensor(run.norm.unnormalize(ch.tokens[:, :c, data.GL_IDX].numpy(), 1, 2))
+    gl = run.norm.unnormalize(ch.tokens[:, :c, data.GL_IDX], 1, 2)
     codes = model.rq.encode(ch.tokens[:, :c], ch.pad[:, :c])
     obs = torch.as_tensor(np.stack([e.observations[SWITCH] for e in episodes]))
     node = model.node(obs, codes, ch.pad[:, :c], gl)
