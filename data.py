@@ -57,6 +57,12 @@ class TokenLayout:
         return slice(OBS_START, OBS_START + self.obs_dim)
 
     @property
+    def seen(self) -> slice:
+        """``[G^(L), o]``: what the agent knows of a past token beside its codes (the prior's
+        optional inputs, ``prior.PriorConfig.context_returns`` / ``context_obs``)."""
+        return slice(GL_IDX, OBS_START + self.obs_dim)
+
+    @property
     def act(self) -> slice:
         """The macro-action ``m``: L actions, flattened."""
         return slice(OBS_START + self.obs_dim, self.size)

@@ -115,17 +115,20 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     """Context tokens at times ``t - cL .. t - L`` of the episodes ``live``, normalized with
     ``norm`` and zero at pads, as ``data.ChunkSampler`` lays out a chunk's context (G = 0: the
     encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start), and
-    the context's G^(L) in env units ``(R, c)`` (zero at pads), from the real rewards."""
+    what the agent saw of them, ``seen = [G^(L), o]`` in env units ``(R, c, 1 + obs_dim)``
+    (zero at pads), from the real rewards and observations."""
     obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
     layout = data.TokenLayout(obs.shape[-1], act.shape[-1], L)
     starts = t + (np.arange(c) - c) * L  # (c,)
     steps = np.clip(starts, 0, None)[:, None] + np.arange(L)  # (c, L)
     GL = rew[:, steps] @ gamma ** np.arange(L)  # (R, c)
-    tokens = norm.normalize(layout.build(0.0, GL, obs[:, steps[:, 0]], act[:, steps]))
+    raw = layout.build(0.0, GL, obs[:, steps[:, 0]], act[:, steps])
     pad = np.broadcast_to(starts < 0, GL.shape).copy()
+    raw[pad] = 0.0
+    tokens = norm.normalize(raw)
     tokens[pad] = 0.0
     tokens[..., layout.G] = 0.0
-    return tokens, pad, np.where(pad, 0.0, GL).astype(np.float32)
+    return tokens, pad, np.ascontiguousarray(raw[..., layout.seen])
 
 
 @dataclass
@@ -135,7 +138,7 @@ class Decision:
     obs: torch.Tensor  # (R, obs_dim) env units
     codes: torch.Tensor  # (R, c, D) context code stacks
     pad: torch.Tensor  # (R, c)
-    gl: torch.Tensor  # (R, c) the context's G^(L), env units, from the real rewards
+    seen: torch.Tensor  # (R, c, 1 + obs_dim) the context's [G^(L), o], env units, real
     plan: mcts.Plan
 
 
@@ -147,12 +150,12 @@ def decide(run: config.Run, hist: History, live, t: int, planner, generators) ->
     rq, cfg = run.model.rq, run.cfg
     dev = rq.codebook.device
     L, c = cfg.macro_len, cfg.context_len
-    tok, pad, gl = context_tokens(hist, live, t, L, c, cfg.gamma, run.norm)
-    pad, gl = torch.from_numpy(pad).to(dev), torch.from_numpy(gl).to(dev)
+    tok, pad, seen = context_tokens(hist, live, t, L, c, cfg.gamma, run.norm)
+    pad, seen = torch.from_numpy(pad).to(dev), torch.from_numpy(seen).to(dev)
     codes = rq.encode(torch.from_numpy(tok).to(dev), pad)
     obs = torch.from_numpy(hist.obs[live, t]).to(dev)
-    plan = mcts.plan(run.model, obs, codes, pad, planner, generators, gl)
-    return Decision(obs, codes, pad, gl, plan)
+    plan = mcts.plan(run.model, obs, codes, pad, planner, generators, seen)
+    return Decision(obs, codes, pad, seen, plan)
 
 
 @torch.no_grad()

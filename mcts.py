@@ -90,10 +90,11 @@ class PlannerModel(Protocol):
     -- and returns an opaque per-node state (the real model caches the context's keys and
     values there); every other call is about candidates of those P nodes."""
 
-    def node(self, obs, ctx, pad, gl=None):
-        """Per-node state for the calls below; ``gl`` ``(P, c)``: the context tokens' G^(L)
-        in env units (real rewards at the root, the decoded G^(L) of the stacks a node's
-        path appended), or None (a model that reads it uses its own estimate)."""
+    def node(self, obs, ctx, pad, seen=None):
+        """Per-node state for the calls below; ``seen`` ``(P, c, 1 + obs_dim)``: the context
+        tokens' [G^(L), o] in env units (at the root the real rewards and observations; for
+        the stacks a node's path appended, each stack's decoded G^(L) and the observation of
+        the node it left), or None (a model that reads them uses its own estimate)."""
 
     def sample(self, node, n_coarse: int, n_complete: int, u, temperature, top):
         """Candidate stacks ``(P, S, D)`` and untempered log-probs ``(P, S)``, drawn with
@@ -215,23 +216,23 @@ def expand_level(
     generators,
     shuffle_generators=None,
     greedy_first: bool = False,
-    gl=None,
+    seen=None,
 ):
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``,
-    gl ``(R, W, c)`` the contexts' G^(L) or None.
+    seen ``(R, W, c, 1 + obs_dim)`` the contexts' [G^(L), o] or None.
     Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
     per root, for ``value=blind`` only; ``greedy_first``: the greedy stack replaces each
     node's first sample, ``root_greedy``). Returns per kept child slot
     ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
-    children's obs, ctx, pad, gl.
+    children's obs, ctx, pad, seen.
     """
     R, W, c, D = ctx.shape
     P, S, No = R * W, n_coarse * n_complete, cfg.n_outcomes
     dev = obs.device
-    gl = None if gl is None else gl.reshape(P, c)
-    node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c), gl)
+    seen = None if seen is None else seen.reshape(P, c, -1)
+    node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c), seen)
     xi, rho = cfg.sample_temperature, cfg.sample_top
     # 1. S candidate stacks per node (Alg. step 1: M x J at the root, B below)
     u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
@@ -275,10 +276,15 @@ def expand_level(
         .numpy()
     )  # one device->host copy per level
     # successor nodes (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree");
-    # the kept stack is a real token (no pad) and enters with its decoded G^(L)
+    # the kept stack is a real token (no pad) and enters with its decoded G^(L) and the
+    # observation it was played from
     child_ctx = slide(ctx.reshape(P, c, D), kept)
     child_pad = slide(pad.reshape(P, c), torch.zeros(P, K, dtype=torch.bool, device=dev))
-    child_gl = None if gl is None else slide(gl, pick(own_GL)).reshape(R, W * K, c)
+    child_seen = None
+    if seen is not None:
+        parent_obs = obs.reshape(P, 1, -1).expand(-1, K, -1)
+        new = torch.cat([pick(own_GL).unsqueeze(-1), parent_obs], -1)  # (P, K, 1 + obs_dim)
+        child_seen = slide(seen, new).reshape(R, W * K, c, -1)
     return dict(
         logit=host[..., 0],
         GL=host[..., 1],
@@ -289,16 +295,18 @@ def expand_level(
         obs=pick(child_obs).reshape(R, W * K, -1),
         ctx=child_ctx.reshape(R, W * K, c, D),
         pad=child_pad.reshape(R, W * K, c),
-        gl=child_gl,
+        seen=child_seen,
     )
 
 
 @torch.no_grad()
-def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, gl=None) -> Tree:
+def build_tree(
+    model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, seen=None
+) -> Tree:
     """App. A "Pre-constructing the Latent Search Space" for R roots at once.
 
-    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``, gl ``(R, c)`` the
-    context's G^(L) (``PlannerModel.node``) or None; ``generators`` one
+    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``, seen ``(R, c, 1 +
+    obs_dim)`` the context's [G^(L), o] (``PlannerModel.node``) or None; ``generators`` one
     ``torch.Generator`` per root. Level 1 proposes M x J stacks per root, levels 2..H
     propose B per node; every candidate is scored over N outcomes and the top kappa kept.
     """
@@ -307,7 +315,7 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
     R, c, D = ctx.shape
     levels = []
     o, cx, pd = obs.unsqueeze(1), ctx.unsqueeze(1), pad.unsqueeze(1)
-    g = None if gl is None else gl.unsqueeze(1)
+    sn = None if seen is None else seen.unsqueeze(1)
     ok = torch.ones(R, 1, dtype=torch.bool)
     # value=blind draws its permutations from streams of their own, so the candidates it
     # proposes are those of the full planner wherever the kept sets agree
@@ -317,9 +325,9 @@ def build_tree(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generator
     for h in range(1, cfg.tree_depth + 1):
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
         greedy = h == 1 and cfg.root_greedy
-        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, g)
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, sn)
         levels.append(lv)
-        o, cx, pd, g = lv["obs"], lv["ctx"], lv["pad"], lv["gl"]
+        o, cx, pd, sn = lv["obs"], lv["ctx"], lv["pad"], lv["seen"]
         ok = torch.from_numpy(lv["valid"])
     # flatten the levels: root, level 1, level 2, ...
     widths = [1] + [lv["valid"].shape[1] for lv in levels]
@@ -464,7 +472,7 @@ class Plan:
     tree: Tree | None = None
 
 
-def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, gl=None) -> Plan:
+def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, seen=None) -> Plan:
     """Build the tree, search it, pick the root child with the most visits (ties: higher Q).
 
     ``tree_depth == 0`` is the paper's H = 0 ablation: the prior's greedy stack, no search.
@@ -474,10 +482,10 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, gl=
     # NOTE(deviation): act_depth > 0 (off by default) executes a prefix of the stack
     act = lambda node, stack: model.macro_action(node, stack[:, : cfg.act_depth or None])
     if cfg.tree_depth == 0:
-        node = model.node(obs, ctx, pad, gl)
+        node = model.node(obs, ctx, pad, seen)
         stack = model.greedy(node)
         return Plan(stack, act(node, stack), None, None, None)
-    tree = search(build_tree(model, obs, ctx, pad, cfg, generators, gl), cfg)
+    tree = search(build_tree(model, obs, ctx, pad, cfg, generators, seen), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
     ok = tree.valid[rows, kids]
@@ -486,5 +494,5 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, gl=
     # most visits, ties broken by the higher Q
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
-    actions = act(model.node(obs, ctx, pad, gl), stack)
+    actions = act(model.node(obs, ctx, pad, seen), stack)
     return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)

@@ -10,12 +10,15 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
 * Depth head, one MLP shared over depths: logits of ``k_{t,l}`` from
   ``[h_t, depth embedding l, sum_{j<l} e(k_{t,j})]``. A stack is never expanded into D tokens.
 * ``prior_nll``, ``top_k_temp_cat``, batched sampling / log-probabilities for the planner.
-* Optional (``context_returns``, not in the paper): each context token's real G^(L), on a
-  symlog scale, is added to the embedding of its stack, so the reward reaches the prior
-  even where the codes dropped it.
+* Optional, not in the paper: what the agent saw of each context token beside its codes,
+  ``seen = [G^(L), o]`` in env units, added to the embedding of its stack --
+  ``context_returns`` its real G^(L) on a symlog scale (the reward reaches the prior even
+  where the codes dropped it), ``context_obs`` its first observation (the codes are
+  observation-conditioned: without it the prior reads the context's actions and rewards
+  only relative to an observation it never sees).
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
-``w`` width, ``n`` samples per row.
+``w`` width, ``n`` samples per row, ``1 + obs_dim`` the features of ``seen``.
 """
 
 from __future__ import annotations
@@ -50,10 +53,18 @@ class PriorConfig:
     """Also read each context token's real G^(L) (symlog, standardized) beside its codes, so
     the reward reaches the prior even where the codes dropped it (DESIGN.md "The context's
     rewards"; off: the paper's prior, codes only)."""
+    context_obs: bool = False
+    """Also read each context token's real first observation beside its codes (DESIGN.md
+    "The context's rewards"; off: the paper's prior, which sees only the current one)."""
 
     @property
     def seq_len(self) -> int:
         return self.context_len + 2
+
+    @property
+    def reads_seen(self) -> bool:
+        """Whether the prior reads ``seen`` (the context's real G^(L) and observations)."""
+        return self.context_returns or self.context_obs
 
 
 PRIOR_PRESETS = {
@@ -177,28 +188,41 @@ class Prior(nn.Module):
         std = torch.ones(cfg.obs_dim) if obs_std is None else torch.as_tensor(obs_std)
         self.register_buffer("obs_mean", mean.float())
         self.register_buffer("obs_std", std.float())
-        if cfg.context_returns:
-            # NOTE(deviation): the paper's prior reads codes only (off by default)
-            # a small MLP, not a linear map: a reward mixes levels (bonuses) with the small
-            # part that carries the hidden variable, and only a nonlinear read separates them
-            self.gl_emb = nn.Sequential(nn.Linear(1, w), nn.GELU(), nn.Linear(w, w))
+        if cfg.reads_seen:
+            # NOTE(deviation): the paper's prior reads the context through its codes only, and
+            # only the current observation (both off by default).
+            # One small MLP over [z, o], not a linear map per field: a reward mixes levels
+            # (bonuses) with the small part that carries the hidden variable, and what that
+            # part says can depend on the observation it was earned in (pen: the pen's
+            # orientation times the hidden goal's) -- only a joint nonlinear read has both
+            n_in = int(cfg.context_returns) + cfg.obs_dim * int(cfg.context_obs)
+            self.seen_emb = nn.Sequential(nn.Linear(n_in, w), nn.GELU(), nn.Linear(w, w))
             self.register_buffer("gl_stats", torch.tensor(gl_stats, dtype=torch.float32))
 
-    def return_features(self, gl, pad, start: int):
-        """What the trunk adds for the context rewards: ``gl_emb`` of the standardized
-        ``symlog(G^(L))`` ``(B, T')`` of tokens at positions ``start ..``, zero on pads and
-        from the current token on (position c: its G^(L) is what the planner predicts, masked
-        as in the encoder) -> ``(B, T', w)``."""
+    def seen_features(self, seen, pad, start: int):
+        """What the trunk adds for what the agent saw of the context tokens at positions
+        ``start ..``: seen ``(B, T', 1 + obs_dim)`` = [G^(L), o] in env units -> ``(B, T', w)``,
+        ``seen_emb`` of the standardized ``symlog(G^(L))`` (``context_returns``) beside the
+        normalized observation (``context_obs``); zero on pads and from
+        the current token on (position c: its G^(L) is what the planner predicts, masked as
+        in the encoder; its observation is the current one, read at every position)."""
         pos = start + torch.arange(pad.shape[1], device=pad.device)
-        known = ~pad & (pos < self.cfg.context_len)
-        z = (symlog(gl) - self.gl_stats[0]) / self.gl_stats[1]
-        return self.gl_emb(torch.where(known, z, 0.0).unsqueeze(-1)) * known.unsqueeze(-1)
+        known = (~pad & (pos < self.cfg.context_len)).unsqueeze(-1)
+        x = []
+        if self.cfg.context_returns:
+            x.append((symlog(seen[..., :1]) - self.gl_stats[0]) / self.gl_stats[1])
+        if self.cfg.context_obs:
+            x.append((seen[..., 1:] - self.obs_mean) / self.obs_std)
+        return self.seen_emb(torch.where(known, torch.cat(x, -1), 0.0)) * known
 
-    def trunk_states(self, codes, pad, obs, past=None, start: int = 0, first: bool = True, gl=None):
+    def trunk_states(
+        self, codes, pad, obs, past=None, start: int = 0, first: bool = True, seen=None
+    ):
         """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
         ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``,
-        ``gl`` ``(B, T')`` those tokens' G^(L) in env units (read with ``context_returns``
-        only; required there when a context position is among them).
+        ``seen`` ``(B, T', 1 + obs_dim)`` those tokens' [G^(L), o] in env units (read with
+        ``context_returns`` / ``context_obs`` only; required there when a context position is
+        among them).
 
         Position t reads the stack of t-1, so with ``first`` (a call from position 0) the
         start vector is prepended and h has ``T'+1`` rows: ``h[:, t]`` predicts the stack at
@@ -207,13 +231,13 @@ class Prior(nn.Module):
         """
         B = codes.shape[0]
         e = self.code_emb(codes).sum(-2)  # (B, T', w)
-        if self.cfg.context_returns and start < self.cfg.context_len:
-            if gl is None:
+        if self.cfg.reads_seen and start < self.cfg.context_len:
+            if seen is None:
                 raise ValueError(
-                    "this prior reads the context's G^(L) (context_returns=True): pass gl, "
-                    "the context tokens' G^(L) in env units"
+                    "this prior reads what the agent saw of its context (context_returns / "
+                    "context_obs): pass seen, the context tokens' [G^(L), o] in env units"
                 )
-            e = e + self.return_features(gl, pad, start)
+            e = e + self.seen_features(seen, pad, start)
         e = torch.where(pad.unsqueeze(-1), self.pad, e)
         if first:
             e = torch.cat([self.start.expand(B, 1, -1), e], 1)
@@ -242,11 +266,12 @@ class Prior(nn.Module):
             pre = pre + F.linear(partial, W_p)
         return self.head[2](self.head[1](pre))
 
-    def forward(self, codes, pad, obs, gl=None) -> torch.Tensor:
+    def forward(self, codes, pad, obs, seen=None) -> torch.Tensor:
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
-        (``gl`` ``(B, T)``: the tokens' G^(L), env units, for ``context_returns``)."""
-        gl = None if gl is None else gl[:, :-1]
-        h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs, gl=gl)  # (B, T, w)
+        (``seen`` ``(B, T, 1 + obs_dim)``: the tokens' [G^(L), o], env units, for a prior
+        that reads it)."""
+        seen = None if seen is None else seen[:, :-1]
+        h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs, seen=seen)  # (B, T, w)
         W_h, W_d, W_p = self.head_parts()
         pre = F.linear(h, W_h).unsqueeze(2) + F.linear(self.depth_emb, W_d, self.head[0].bias)
         if self.cfg.depth > 1:  # (B, T, D, 2w); depth 1's partial sum is zero
@@ -256,11 +281,11 @@ class Prior(nn.Module):
 
     # -- the planner's queries: one trunk call for all rows ---------------------------------
 
-    def context_state(self, obs, ctx, pad, gl=None):
+    def context_state(self, obs, ctx, pad, seen=None):
         """Trunk over a context: obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad
-        ``(N, c)``, gl ``(N, c)`` the context's G^(L) (``context_returns``) -> h ``(N, w)``
-        predicting the current stack (position c), and the cache."""
-        h, cache = self.trunk_states(ctx, pad, obs, gl=gl)
+        ``(N, c)``, seen ``(N, c, 1 + obs_dim)`` the context's [G^(L), o] (for a prior that
+        reads it) -> h ``(N, w)`` predicting the current stack (position c), and the cache."""
+        h, cache = self.trunk_states(ctx, pad, obs, seen=seen)
         return h[:, -1], cache
 
     def select_cache(self, cache, index: torch.Tensor):
@@ -334,11 +359,12 @@ def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
     return Prior.from_checkpoint(ckpt, expect)
 
 
-def loss(model, codes, pad, obs, mask, gl=None) -> dict:
+def loss(model, codes, pad, obs, mask, seen=None) -> dict:
     """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
-    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, gl ``(B, T)`` the
-    tokens' G^(L) in env units (read only by a ``context_returns`` prior)."""
-    return prior_nll(model(codes, pad, obs, gl), codes, mask)
+    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, seen ``(B, T, 1 +
+    obs_dim)`` the tokens' [G^(L), o] in env units (read only by a prior with
+    ``context_returns`` / ``context_obs``)."""
+    return prior_nll(model(codes, pad, obs, seen), codes, mask)
 
 
 # --------------------------------------------------------------------------- planner adapter
@@ -360,14 +386,15 @@ class LatentModel:
         self.c = prior_model.cfg.context_len
 
     @torch.no_grad()
-    def node(self, obs, ctx, pad, gl=None) -> dict:
-        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, gl ``(P, c)``
-        the context's G^(L) in env units where known (None: the decoder's reconstruction of
-        it from the codes; read only by a ``context_returns`` prior)."""
+    def node(self, obs, ctx, pad, seen=None) -> dict:
+        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, seen ``(P, c, 1 +
+        obs_dim)`` the context's [G^(L), o] in env units where known (None: the decoder's
+        reconstruction of them from the codes; read only by a prior that reads them)."""
         x, dcache = self.rq.decode(ctx, pad, obs)
-        if gl is None and self.prior.cfg.context_returns:
-            gl = self.rq.fields(x)["GL"]
-        h, pcache = self.prior.context_state(obs, ctx, pad, gl)
+        if seen is None and self.prior.cfg.reads_seen:
+            f = self.rq.fields(x)
+            seen = torch.cat([f["GL"].unsqueeze(-1), f["obs"]], -1)
+        h, pcache = self.prior.context_state(obs, ctx, pad, seen)
         return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 
     @torch.no_grad()

@@ -379,7 +379,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     rq.eval().requires_grad_(False)
 
     # stage 2: prior on the frozen RQ-VAE's codes (per batch; in long runs a table of them)
-    c, o, gl_i = cfg.context_len, cfg.rqvae.layout.obs, data.GL_IDX
+    c, o, seen = cfg.context_len, cfg.rqvae.layout.obs, cfg.rqvae.layout.seen
     gl_stats = prior.return_stats(sampler.table.GL[sampler.table.token_rows()])
     pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
@@ -394,8 +394,8 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     def prior_batch(tokens, pad, valid, codes, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        gl = norm.unnormalize(tokens[..., gl_i], gl_i, gl_i + 1)  # env units
-        return prior.loss(net, codes, pad, obs, valid & ~pad, gl)
+        known = norm.unnormalize(tokens[..., seen], seen.start, seen.stop)  # [G^(L), o], env units
+        return prior.loss(net, codes, pad, obs, valid & ~pad, known)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)

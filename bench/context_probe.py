@@ -87,20 +87,22 @@ def held_out_chunks(cfg: config.TrainConfig, norm, n: int, before: int = 0):
 
 
 @torch.no_grad()
-def prior_state(run: config.Run, tokens, pad, blank: bool = False, own_gl: bool = False):
+def prior_state(run: config.Run, tokens, pad, blank: bool = False, own_seen: bool = False):
     """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)``;
-    ``own_gl``: a ``context_returns`` prior reads the G^(L) its codes reconstruct instead of
-    the real ones (what the raw rewards add beyond the codes)."""
+    ``own_seen``: a prior that reads the context's real [G^(L), o] (``context_returns`` /
+    ``context_obs``) reads what its codes reconstruct instead (what the raw inputs add beyond
+    the codes)."""
     rq, pr, c = run.model.rq, run.model.prior, run.cfg.context_len
     lay = run.cfg.rqvae.layout
     ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
     codes = rq.encode(tokens[:, :c], ctx_pad)
     mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
     obs = tokens[:, c, lay.obs] * std + mean
-    gl = run.norm.unnormalize(tokens[:, :c, data.GL_IDX], 1, 2)
-    if own_gl:
-        gl = rq.fields(rq.decode(codes, ctx_pad, obs)[0])["GL"]
-    return pr.context_state(obs, codes, ctx_pad, gl)[0]
+    seen = run.norm.unnormalize(tokens[:, :c, lay.seen], lay.seen.start, lay.seen.stop)
+    if own_seen:
+        f = rq.fields(rq.decode(codes, ctx_pad, obs)[0])
+        seen = torch.cat([f["GL"].unsqueeze(-1), f["obs"]], -1)
+    return pr.context_state(obs, codes, ctx_pad, seen)[0]
 
 
 def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float, per_target: bool = False):
@@ -147,9 +149,9 @@ def main(args: ProbeConfig) -> dict:
         "context blanked": prior_state(run, ch.tokens, ch.pad, blank=True).numpy(),
         "the raw inputs (context tokens + current observation), no model": raw,
     }
-    if run.model.prior.cfg.context_returns:
-        own = prior_state(run, ch.tokens, ch.pad, own_gl=True).numpy()
-        states = {"full context, G^(L) as its codes reconstruct it": own, **states}
+    if run.model.prior.cfg.reads_seen:
+        own = prior_state(run, ch.tokens, ch.pad, own_seen=True).numpy()
+        states = {"full context, G^(L) and o as its codes reconstruct them": own, **states}
     per = {k: ridge_r2(x, target, args.ridge, per_target=True) for k, x in states.items()}
     r2 = {k: float(v.mean()) for k, v in per.items()}
     gl_std = float(run.norm.std[lay.GL])

@@ -126,14 +126,14 @@ def run_oracle_codes(run, slots, seeds, act, T: int) -> dict:
     while t < T and not batch.done.all():
         live = np.flatnonzero(~batch.done)
         want = lookahead(name, batch, live, act, L)  # (R, L, a) env units
-        ctx, pad, gl = evaluate.context_tokens(hist, live, t, L, c, cfg.gamma, norm)
+        ctx, pad, seen = evaluate.context_tokens(hist, live, t, L, c, cfg.gamma, norm)
         cur = norm.normalize(lay.build(0.0, 0.0, hist.obs[live, t], want))[:, None]
         cur[..., lay.G] = cur[..., lay.GL] = 0.0  # both masked in the encoder
         tokens = torch.from_numpy(np.concatenate([ctx, cur], 1))
         pad_t = torch.from_numpy(np.concatenate([pad, np.zeros((len(live), 1), bool)], 1))
         codes = model.rq.encode(tokens, pad_t)  # causal: the context's codes are decide's
         obs = torch.from_numpy(hist.obs[live, t])
-        node = model.node(obs, codes[:, :c], pad_t[:, :c], torch.from_numpy(gl))
+        node = model.node(obs, codes[:, :c], pad_t[:, :c], torch.from_numpy(seen))
         got = model.macro_action(node, codes[:, c]).numpy()
         err.append(np.abs(got - np.clip(want, -1, 1)).mean(-1).mean(-1))
         for j in range(min(L, T - t)):

@@ -120,7 +120,7 @@ def main(args: QCheckConfig) -> dict:
             plan, tree = d.plan, d.plan.tree
             kids = tree.children(np.zeros(len(live), dtype=np.int64))
             rows = np.arange(len(live))[:, None]
-            node = model.node(d.obs, d.codes, d.pad, d.gl)
+            node = model.node(d.obs, d.codes, d.pad, d.seen)
             greedy = model.greedy(node).unsqueeze(1)  # (P, 1, D): candidate 0
             stacks = torch.cat([greedy, torch.from_numpy(plan.root_stacks)], 1)
             acts = model.decode_current(node, stacks)["actions"].cpu().numpy()

@@ -38,7 +38,7 @@ def linear_episodes(n=40, T=60, obs_dim=4, act_dim=2, seed=0, regimes=(0.0,)):
 
 def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overrides):
     """Randomly initialized tiny RQ-VAE + prior behind the planner's interface."""
-    pr_over = {"context_returns": overrides.pop("context_returns", False)}  # the prior's own
+    pr_over = {k: overrides.pop(k, False) for k in ("context_returns", "context_obs")}  # prior's
     rq_cfg = rqvae.RQVAEConfig(
         obs_dim=obs_dim,
         act_dim=act_dim,
@@ -85,23 +85,34 @@ def falling_episodes(n=150, T=40, p_fall=0.08, seed=0):
     return eps
 
 
-def reward_goal_episodes(n=400, T=6, switch=4, obs_dim=6, bonus=20.0, p_bonus=0.3, seed=0):
+def reward_goal_episodes(
+    n=400, T=6, switch=4, obs_dim=6, bonus=20.0, p_bonus=0.3, seed=0, sign_in_obs=False
+):
     """A hidden goal ``g = +-1`` per episode that only the rewards reveal before it matters.
     Until step ``switch`` the actions are uniform noise, whatever g; from then on they are
     ``0.7 g``. A reward is ``0.3 g``, or on a random ``p_bonus`` of the steps a bonus of
     ``bonus`` that says nothing about g and dominates the rewards' spread, as pen's bonuses
     do. The observation is the phase flag (0 before the switch, 1 after) and noise. The
     episode's regime is g; ``bonus_steps`` (the boolean ``(T,)`` per episode) is returned
-    beside the episodes."""
+    beside the episodes.
+
+    ``sign_in_obs``: a reward is ``0.3 g s`` with a second hidden sign ``s = +-1`` per
+    episode that observation column 1 shows before the switch only (0 from then on), as
+    pen's reward is a product of the hidden goal and the pen's visible orientation: the
+    rewards tell g only read against the context's observations, not the current one."""
     rng = np.random.default_rng(seed)
     eps, bonus_steps = [], []
     for _ in range(n):
         g = rng.choice([-1.0, 1.0])
         o = np.c_[np.arange(T + 1) >= switch, rng.normal(0, 0.3, (T + 1, obs_dim - 1))]
+        sign = 1.0
+        if sign_in_obs:
+            sign = rng.choice([-1.0, 1.0])
+            o[:, 1] = np.where(np.arange(T + 1) < switch, sign, 0.0)
         a = rng.uniform(-1, 1, (T, 2))
         a[switch:] = 0.7 * g + rng.normal(0, 0.05, (T - switch, 2))
         b = rng.random(T) < p_bonus
-        r = np.where(b, bonus, 0.3 * g)
+        r = np.where(b, bonus, 0.3 * g * sign)
         trunc = np.zeros(T, bool)
         trunc[-1] = True
         eps.append(data.Episode(o.astype(np.float32), a.astype(np.float32), r.astype(np.float32),

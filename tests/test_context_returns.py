@@ -6,6 +6,7 @@ through its codes, plays a coin flip."""
 
 import dataclasses
 import shutil
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,32 +25,38 @@ def greedy_sign(run: config.Run, episodes) -> np.ndarray:
     model, c = run.model, run.cfg.context_len
     s = data.ChunkSampler(episodes, run.cfg.macro_len, c, run.cfg.gamma, run.norm)
     ch = s.chunk_at(np.arange(len(episodes)), np.full(len(episodes), SWITCH))
-    gl = run.norm.unnormalize(ch.tokens[:, :c, data.GL_IDX], 1, 2)
+    sl = run.cfg.rqvae.layout.seen
+    seen = run.norm.unnormalize(ch.tokens[:, :c, sl], sl.start, sl.stop)
     codes = model.rq.encode(ch.tokens[:, :c], ch.pad[:, :c])
     obs = torch.as_tensor(np.stack([e.observations[SWITCH] for e in episodes]))
-    node = model.node(obs, codes, ch.pad[:, :c], gl)
+    node = model.node(obs, codes, ch.pad[:, :c], seen)
     return np.sign(model.macro_action(node, model.greedy(node))[:, 0, 0].numpy())
 
 
-def follows_the_rewards(run_dir) -> tuple[float, float]:
+def follows_the_rewards(run_dir, sign_in_obs: bool = False) -> tuple[float, float]:
     """Share of held-out episodes whose greedy action has the sign of the goal the context's
     rewards say: as recorded, and with the goal-bearing rewards negated (the same actions,
-    observations and bonuses), over the contexts where some token has no bonus at all."""
+    observations and bonuses) -- or with ``sign_in_obs`` the context's observed sign negated
+    (the same rewards) -- over the contexts where some token has no bonus at all."""
     run = config.load_run(run_dir)
-    eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3)
+    eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3, sign_in_obs=sign_in_obs)
     L = run.cfg.macro_len
     clean = np.array([not b[:SWITCH].reshape(-1, L).any(1).all() for b in bonus])
-    flipped = [dataclasses.replace(e, rewards=np.where(b, e.rewards, -e.rewards))
-               for e, b in zip(eps, bonus)]  # fmt: skip
+    flip_obs = lambda e: e.observations * np.array([1.0, -1.0, 1.0], np.float32)
+    flipped = [
+        dataclasses.replace(e, observations=flip_obs(e))
+        if sign_in_obs
+        else dataclasses.replace(e, rewards=np.where(b, e.rewards, -e.rewards))
+        for e, b in zip(eps, bonus)
+    ]
     g = np.array([e.regime for e in eps])
     a, a_flipped = greedy_sign(run, eps), greedy_sign(run, flipped)
     return float(np.mean((a == g)[clean])), float(np.mean((a_flipped == -g)[clean]))
 
 
-def test_the_prior_hears_the_reward_only_with_context_returns(tmp_path):
-    episodes, _ = reward_goal_episodes(obs_dim=3)
+def tiny_config(tmp_path) -> config.TrainConfig:
     base = config.preset_config("tiny", "hopper")
-    cfg = dataclasses.replace(
+    return dataclasses.replace(
         base,
         macro_len=2,
         context_len=2,
@@ -59,13 +66,44 @@ def test_the_prior_hears_the_reward_only_with_context_returns(tmp_path):
         val_every=10**6,
         ckpt_every=10**6,
     )
+
+
+def retrain_prior(cfg, run, name, episodes, **flags):
+    """Stage 2 again on the same stage 1 (copied), with ``flags`` set in the prior's config."""
+    out = Path(cfg.run_dir) / name
+    out.mkdir()
+    shutil.copy(run / "rqvae.pt", out / "rqvae.pt")
+    prior_cfg = dataclasses.replace(cfg.prior, **flags)
+    return train.fit(dataclasses.replace(cfg, prior=prior_cfg, resume=str(out)), episodes)
+
+
+def test_the_prior_hears_the_reward_only_with_context_returns(tmp_path):
+    episodes, _ = reward_goal_episodes(obs_dim=3)
+    cfg = tiny_config(tmp_path)
     plain = train.fit(cfg, episodes)
-    # the same stage 1 (copied), a prior that reads the context's rewards
-    hears = tmp_path / "hears"
-    hears.mkdir()
-    shutil.copy(plain / "rqvae.pt", hears / "rqvae.pt")
-    prior_cfg = dataclasses.replace(cfg.prior, context_returns=True)
-    train.fit(dataclasses.replace(cfg, prior=prior_cfg, resume=str(hears)), episodes)
+    hears = retrain_prior(cfg, plain, "hears", episodes, context_returns=True)
     with_it, without = follows_the_rewards(hears), follows_the_rewards(plain)
+    assert min(with_it) > 0.85, with_it
+    assert max(abs(x - 0.5) for x in without) < 0.1, without
+
+
+def test_the_prior_reads_the_reward_against_the_contexts_observations(tmp_path):
+    """Where a reward tells the goal only together with the observation it was earned in
+    (pen's case), the rewards alone leave a coin flip; ``context_obs`` beside them resolves
+    it, and follows the observed sign when that is negated. (The rule is a product of two
+    inputs: below ~2000 prior steps or ~2000 episodes the tiny prior memorizes the training
+    episodes instead; at 3000 / 3000 it found the rule on each of 3 seeds tried, 1.0 vs
+    0.47-0.53.)"""
+    episodes, _ = reward_goal_episodes(n=3000, obs_dim=3, sign_in_obs=True)
+    base = tiny_config(tmp_path)
+    cfg = dataclasses.replace(
+        base,
+        prior=dataclasses.replace(base.prior, context_returns=True),
+        stage2=dataclasses.replace(base.stage2, steps=3000),
+    )
+    rewards_only = train.fit(cfg, episodes)
+    both = retrain_prior(cfg, rewards_only, "both", episodes, context_obs=True)
+    with_it = follows_the_rewards(both, sign_in_obs=True)
+    without = follows_the_rewards(rewards_only, sign_in_obs=True)
     assert min(with_it) > 0.85, with_it
     assert max(abs(x - 0.5) for x in without) < 0.1, without

@@ -21,8 +21,8 @@ class Fake:
     def _v(self, k):
         return self.value[k % len(self.value)].float()
 
-    def node(self, obs, ctx, pad, gl=None):
-        self.nodes.append((ctx.clone(), pad.clone(), None if gl is None else gl.clone()))
+    def node(self, obs, ctx, pad, seen=None):
+        self.nodes.append((ctx.clone(), pad.clone(), None if seen is None else seen.clone(), obs))
         return {"obs": obs}
 
     def sample(self, node, n_coarse, n_complete, u, temperature, top):
@@ -87,19 +87,21 @@ def test_node_counts_and_keeping():
 @pytest.mark.parametrize("value", ["full", "blind"])
 def test_the_context_slides_inside_the_tree(value):
     """A child's context is its parent's shifted by one plus the edge's stack (and its pad
-    and the context's G^(L) shifted likewise, the edge's decoded G^(L) appended): (o',
-    ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree")."""
+    and the context's [G^(L), o] shifted likewise, the edge's decoded G^(L) and the parent's
+    observation appended): (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the
+    tree")."""
     model = Fake(np.random.default_rng(0).normal(size=997))
     R, c = 2, 3
     ctx = torch.randint(0, 50, (R, c, 1))
     pad = torch.tensor([[True, True, False], [False, False, False]])
-    gl = torch.randn(R, c)
-    tree = mcts.build_tree(model, torch.zeros(R, 2), ctx, pad, cfg(value=value), gens([0, 1]), gl)
+    seen = torch.randn(R, c, 3)  # [G^(L), o] with a 2-dim observation
+    obs = torch.randn(R, 2)
+    tree = mcts.build_tree(model, obs, ctx, pad, cfg(value=value), gens([0, 1]), seen)
     assert len(model.nodes) == 3  # H = 3 levels: the root, then its children, grandchildren
-    assert torch.equal(model.nodes[0][2], gl)
+    assert torch.equal(model.nodes[0][2], seen)
     for h in (1, 2):  # the nodes of level h + 1 are the kept children of level h
-        parent_ctx, parent_pad, parent_gl = model.nodes[h - 1]
-        child_ctx, child_pad, child_gl = model.nodes[h]
+        parent_ctx, parent_pad, parent_seen, parent_obs = model.nodes[h - 1]
+        child_ctx, child_pad, child_seen, _ = model.nodes[h]
         W = parent_ctx.shape[0] // R
         K = child_ctx.shape[0] // (R * W)
         p_ctx = parent_ctx.reshape(R, W, 1, c, 1).expand(-1, -1, K, -1, -1).reshape(R, -1, c, 1)
@@ -109,12 +111,15 @@ def test_the_context_slides_inside_the_tree(value):
         assert torch.equal(child_ctx[:, :, :-1], p_ctx[:, :, 1:])
         assert torch.equal(child_ctx[:, :, -1], edges)
         assert torch.equal(child_pad[:, :, :-1], p_pad[:, :, 1:]) and not child_pad[..., -1].any()
-        p_gl = parent_gl.reshape(R, W, 1, c).expand(-1, -1, K, -1).reshape(R, -1, c)
-        child_gl = child_gl.reshape(R, -1, c)
-        assert torch.equal(child_gl[:, :, :-1], p_gl[:, :, 1:])
+        per_child = lambda x: x.reshape(R, W, 1, *x.shape[1:]).expand(-1, -1, K, *x.shape[1:])
+        p_seen = per_child(parent_seen).reshape(R, -1, c, 3)
+        child_seen = child_seen.reshape(R, -1, c, 3)
+        assert torch.equal(child_seen[:, :, :-1], p_seen[:, :, 1:])
         ok = tree.valid[:, tree.level == h]
         edge_gl = model._v(edges[..., 0])  # the edge's own decoded G^(L) (blind: not shuffled)
-        assert torch.allclose(child_gl[:, :, -1][ok], edge_gl[ok])
+        assert torch.allclose(child_seen[:, :, -1, 0][ok], edge_gl[ok])
+        # the edge was played from its parent node's observation
+        assert torch.equal(child_seen[:, :, -1, 1:], per_child(parent_obs).reshape(R, -1, 2))
 
 
 def test_duplicates_merged_before_keeping():

@@ -212,19 +212,37 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
         prior.load(model.checkpoint(), expect=tiny(width=64))
 
 
-def test_context_returns_reads_only_the_contexts_rewards():
-    """With ``context_returns`` position t+1 reads token t's G^(L) for context tokens only:
-    not at pads, not the current token's (masked as in the encoder), never earlier positions."""
+@pytest.mark.parametrize(
+    "flags, feature",
+    [
+        (dict(context_returns=True), 0),
+        (dict(context_obs=True), 1),
+        (dict(context_returns=True, context_obs=True), 2),
+        (dict(context_returns=True, context_obs=True), 0),
+    ],
+)
+def test_the_prior_reads_only_what_it_saw_of_the_context(flags, feature):
+    """With ``context_returns`` / ``context_obs`` position t+1 reads token t's G^(L) /
+    observation (``seen[..., 0]`` / ``seen[..., 1:]``) for context tokens only: not at pads,
+    not the current token's (masked as in the encoder), never earlier positions; a feature
+    the prior does not read moves nothing."""
     torch.manual_seed(0)
-    cfg = tiny(context_returns=True)  # c = 3: tokens 0-2 context, 3 current, 4 next
-    model = prior.build(cfg, gl_stats=(1.0, 2.0)).eval()
+    cfg = tiny(**flags)  # c = 3: tokens 0-2 context, 3 current, 4 next
+    model = prior.build(cfg, torch.zeros(2), torch.full((2,), 2.0), gl_stats=(1.0, 2.0)).eval()
     codes, obs = torch.randint(8, (2, 5, 2)), torch.randn(2, 2)
     pad = torch.tensor([[True, False, False, False, False], [False] * 5])
-    gl = torch.randn(2, 5) * 10
+    seen = torch.randn(2, 5, 3) * 10
+    one = torch.zeros(3)
+    one[feature] = 5.0
     with torch.no_grad():
-        base = model(codes, pad, obs, gl)
-        moved = lambda t, row=1: model(codes, pad, obs, gl + 5.0 * (torch.arange(5) == t) * (
-            torch.arange(2) == row)[:, None])  # fmt: skip
+        base = model(codes, pad, obs, seen)
+        moved = lambda t, row=1: model(codes, pad, obs, seen + one * ((torch.arange(5) == t) * (
+            torch.arange(2) == row)[:, None])[..., None])  # fmt: skip
+        for f, on in ((0, cfg.context_returns), (1, cfg.context_obs), (2, cfg.context_obs)):
+            other = torch.zeros(3)
+            other[f] = 5.0
+            changed = not torch.allclose(model(codes, pad, obs, seen + other), base)
+            assert changed == on
         for t in (3, 4):  # the current and the next token's G^(L) are never read
             torch.testing.assert_close(moved(t), base)
         torch.testing.assert_close(moved(0, row=0), base)  # a pad's
@@ -233,17 +251,18 @@ def test_context_returns_reads_only_the_contexts_rewards():
             assert (diff[1, t + 1 :] > 0).all() and (diff[1, : t + 1] == 0).all()
             assert (diff[0] == 0).all()
         back = prior.load(model.checkpoint(), expect=cfg).eval()
-        torch.testing.assert_close(back(codes, pad, obs, gl), base)
-    with pytest.raises(ValueError, match="pass gl"):
+        torch.testing.assert_close(back(codes, pad, obs, seen), base)
+    with pytest.raises(ValueError, match="pass seen"):
         model(codes, pad, obs)
     np.testing.assert_allclose(prior.return_stats(np.array([-np.e + 1, np.e - 1])), (0.0, 1.0))
 
 
-@pytest.mark.parametrize("context_returns", [False, True])
-def test_latent_model_cached_queries_match_full_passes(context_returns):
+@pytest.mark.parametrize("reads", [False, True])
+def test_latent_model_cached_queries_match_full_passes(reads):
     torch.manual_seed(0)
     model = tiny_latent_model(
-        context_returns=context_returns,
+        context_returns=reads,
+        context_obs=reads,
         obs_dim=2,
         act_dim=2,
         macro_len=2,
@@ -257,8 +276,8 @@ def test_latent_model_cached_queries_match_full_passes(context_returns):
     P, S, n = 3, 4, 2
     obs, ctx = torch.randn(P, 2), torch.randint(8, (P, 3, 2))
     pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
-    gl = torch.randn(P, 3)
-    node = model.node(obs, ctx, pad, gl)
+    seen = torch.randn(P, 3, 3)
+    node = model.node(obs, ctx, pad, seen)
     stacks = torch.randint(8, (P, S, 2))
     outcomes = torch.randint(8, (P, S, n, 2))
     GL = model.current_return(node, stacks)
@@ -279,22 +298,23 @@ def test_latent_model_cached_queries_match_full_passes(context_returns):
                 )
     u = torch.rand(P, S, n, 2, generator=torch.Generator().manual_seed(0))
     out = model.sample_outcomes(node, stacks, n, u, 1.0, 1.0)
-    _, cache = pr.context_state(obs, ctx, pad, gl)
+    _, cache = pr.context_state(obs, ctx, pad, seen)
     for s in range(S):
         h = pr.next_state(cache, stacks[:, s], obs)
         ref, _ = pr.sample_from(h, n, 1, 1.0, 1.0, u[:, s])
         assert torch.equal(out[:, s], ref)
 
 
-def test_latent_model_without_the_rewards_reads_its_own_reconstruction():
-    """A ``context_returns`` node without ``gl`` (the benches' calls) uses the decoder's G^(L)
-    of the context codes."""
+def test_latent_model_without_what_it_saw_reads_its_own_reconstruction():
+    """A node of a prior that reads ``seen`` but is given none (the benches' calls) uses the
+    decoder's G^(L) and observations of the context codes."""
     torch.manual_seed(0)
     kw = dict(obs_dim=2, act_dim=2, macro_len=2, context_len=3, depth=2, codebook_size=8)
-    model = tiny_latent_model(context_returns=True, **kw)
+    model = tiny_latent_model(context_returns=True, context_obs=True, **kw)
     obs, ctx = torch.randn(3, 2), torch.randint(8, (3, 3, 2))
     pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
-    own = model.rq.fields(model.rq.decode(ctx, pad, obs)[0])["GL"]
-    h = lambda gl=None: model.node(obs, ctx, pad, gl)["h"]
+    f = model.rq.fields(model.rq.decode(ctx, pad, obs)[0])
+    own = torch.cat([f["GL"].unsqueeze(-1), f["obs"]], -1)
+    h = lambda seen=None: model.node(obs, ctx, pad, seen)["h"]
     torch.testing.assert_close(h(), h(own))
     assert not torch.allclose(h(), h(own + 3))

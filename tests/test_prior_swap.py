@@ -27,23 +27,23 @@ class MLPPrior(prior.Prior):
         w, c = cfg.width, cfg.context_len
         self.mlp = nn.Sequential(nn.Linear((c + 1) * w, 2 * w), nn.GELU(), nn.Linear(2 * w, w))
 
-    def trunk_states(self, codes, pad, obs, past=None, start=0, first=True, gl=None):
+    def trunk_states(self, codes, pad, obs, past=None, start=0, first=True, seen=None):
         B, c = codes.shape[0], self.cfg.context_len
         e = torch.where(pad.unsqueeze(-1), self.pad, self.code_emb(codes).sum(-2))
         if first:
             e = torch.cat([self.start.expand(B, 1, -1), e], 1)
-        seen = e if past is None else torch.cat([past, e], 1)  # the "cache": embeddings so far
-        window = torch.cat([self.pad.expand(B, c, -1), seen], 1)  # left pads before the start
+        so_far = e if past is None else torch.cat([past, e], 1)  # the "cache": embeddings
+        window = torch.cat([self.pad.expand(B, c, -1), so_far], 1)  # left pads before the start
         obs_n = (obs - self.obs_mean) / self.obs_std
         n_new = e.shape[1]
         h = torch.stack(
             [
                 self.mlp(torch.cat([window[:, t : t + c].flatten(1), self.obs_emb(obs_n)], -1))
-                for t in range(seen.shape[1] - n_new + 1, seen.shape[1] + 1)
+                for t in range(so_far.shape[1] - n_new + 1, so_far.shape[1] + 1)
             ],
             1,
         )  # (B, n_new, w): position t reads the c embeddings before it
-        return h, seen
+        return h, so_far
 
     def select_cache(self, cache, index):
         return cache[index]

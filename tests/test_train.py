@@ -314,7 +314,7 @@ def test_the_agent_builds_its_context_as_training_chunks_do():
     hist = evaluate.History(ep[0].observations[None], pad_to(ep[0].actions, L)[None],
                             pad_to(ep[0].rewards.astype(np.float64), L)[None])  # fmt: skip
     for t in (0, 2, 7, 12, 13, T - 1):
-        tok, pad, gl = evaluate.context_tokens(hist, [0], t, L, c, g, sampler.normalizer)
+        tok, pad, seen = evaluate.context_tokens(hist, [0], t, L, c, g, sampler.normalizer)
         ch = sampler.chunk_at(np.array([0]), np.array([t]))
         np.testing.assert_array_equal(pad, ch.pad[:, :c].numpy())
         torch.testing.assert_close(
@@ -323,8 +323,9 @@ def test_the_agent_builds_its_context_as_training_chunks_do():
             atol=1e-5,
             rtol=1e-5,
         )
-        want_gl = sampler.normalizer.unnormalize(ch.tokens[:, :c, data.GL_IDX].numpy(), 1, 2)
-        np.testing.assert_allclose(gl, np.where(pad, 0.0, want_gl), atol=1e-4)
+        sl = data.TokenLayout(11, 3, L).seen
+        want = sampler.normalizer.unnormalize(ch.tokens[:, :c, sl].numpy(), sl.start, sl.stop)
+        np.testing.assert_allclose(seen, np.where(pad[..., None], 0.0, want), atol=1e-4)
         assert pad.sum() == c - min(c, t // L)  # a context token needs a whole macro step
 
 
