@@ -335,7 +335,9 @@ class Prior(nn.Module):
     def from_checkpoint(cls, ckpt: dict, expect: PriorConfig | None = None) -> Prior:
         """Rebuild from ``checkpoint()``; with ``expect``, a config mismatch is a clear error."""
         model = cls(load_config(PriorConfig, ckpt["config"], expect, "prior"))
-        model.load_state_dict(ckpt["model"])
+        # checkpoints from before context_obs called the same G^(L)-only MLP gl_emb
+        state = {k.replace("gl_emb.", "seen_emb.", 1): v for k, v in ckpt["model"].items()}
+        model.load_state_dict(state)
         return model
 
 
