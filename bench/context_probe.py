@@ -5,8 +5,9 @@ choice moves with the context's rewards (a diagnostic, not a test).
 
 On held-out chunks (the run's validation episodes), with the agent's own pipeline: the c
 context tokens are encoded to codes by the RQ-VAE, and the prior's state ``h`` at the current
-token is ``Prior.context_state(current observation, context codes, their G^(L))`` (the G^(L)
-read only by a ``context_returns`` prior), the state that picks the stack the agent plays.
+token is ``Prior.context_state(current observation, context codes, seen)`` (``seen``, the
+context's real G^(L) and observations, read only by a ``context_returns`` / ``context_obs``
+prior), the state that picks the stack the agent plays.
 
 (a) **Probe.** Ridge regression from ``h`` to the hidden variable -- the episode's force
     regime on Stochastic MuJoCo; on a POMDP run the masked observation channels (pen: the
@@ -14,7 +15,8 @@ read only by a ``context_returns`` prior), the state that picks the stack the ag
     and the same with the context blanked (every context token a pad, as at an episode's
     start), so that the difference is what the history adds beyond the current observation;
     and the same probe on the raw normalized inputs (the context tokens and the current
-    observation), what a linear read-out of the agent's inputs finds.
+    observation, and the current observation alone), what a linear read-out of the agent's
+    inputs finds. ``--mlp-epochs N`` adds a nonlinear read-out of each (``mlp_r2``).
 (b) **Sensitivity.** The KL divergence of the prior's depth-1 distribution, and the share of
     chunks whose greedy depth-1 code changes, when every context token's G^(L) is shifted by
     ``--shift`` of its spread in the data (or ``--gl-shift`` in env units; then re-encoded,
@@ -33,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import tyro
+from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import config  # noqa: E402
@@ -56,6 +59,9 @@ class ProbeConfig:
     the pen is turned to the goal and the observation shows where the goal is."""
     ridge: float = 1e-2
     """Ridge penalty per chunk of the probe (on standardized states)."""
+    mlp_epochs: int = 0
+    """Also a nonlinear read-out of each state (``mlp_r2``) for this many epochs (0: off; 200
+    takes about a minute per row at 8192 chunks on one thread)."""
     threads: int = 1
 
 
@@ -119,6 +125,42 @@ def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float, per_target: bool = False)
     return r2 if per_target else float(np.mean(r2))
 
 
+def mlp_r2(x: np.ndarray, y: np.ndarray, epochs: int, per_target: bool = False, seed: int = 0):
+    """R^2 of a nonlinear read-out: a 2-layer GELU MLP (width 256, AdamW) fit to the
+    standardized targets on the first half of the rows, the epoch picked on that half's last
+    quarter, scored on the second half (as ``ridge_r2``)."""
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    n = len(x) // 2
+    fit = n * 3 // 4
+    x = torch.as_tensor(x, dtype=torch.float32)
+    y = torch.as_tensor(y, dtype=torch.float32)
+    x = (x - x[:fit].mean(0)) / (x[:fit].std(0) + 1e-6)
+    y = (y - y[:fit].mean(0)) / (y[:fit].std(0) + 1e-6)
+    net = nn.Sequential(nn.Linear(x.shape[1], 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
+                        nn.Linear(256, y.shape[1]))  # fmt: skip
+    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-2)
+
+    def r2(lo, hi):
+        with torch.no_grad():
+            resid = ((net(x[lo:hi]) - y[lo:hi]) ** 2).sum(0)
+        return 1 - resid / ((y[lo:hi] - y[:fit].mean(0)) ** 2).sum(0).clamp_min(1e-12)
+
+    best, state = -np.inf, None
+    for _ in range(epochs):
+        for b in torch.randperm(fit, generator=gen).split(256):
+            loss = ((net(x[b]) - y[b]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        score = float(r2(fit, n).mean())
+        if score > best:
+            best, state = score, {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(state)
+    out = r2(n, len(x)).numpy().astype(np.float64)
+    return out if per_target else float(out.mean())
+
+
 @torch.no_grad()
 def sensitivity(run: config.Run, ch, field: slice, shift: float) -> dict:
     """KL(base || shifted) of the depth-1 distribution and the share of changed greedy
@@ -148,11 +190,15 @@ def main(args: ProbeConfig) -> dict:
         "full context": prior_state(run, ch.tokens, ch.pad).numpy(),
         "context blanked": prior_state(run, ch.tokens, ch.pad, blank=True).numpy(),
         "the raw inputs (context tokens + current observation), no model": raw,
+        "the current observation alone, no model": ch.tokens[:, c, lay.obs].numpy(),
     }
     if run.model.prior.cfg.reads_seen:
         own = prior_state(run, ch.tokens, ch.pad, own_seen=True).numpy()
         states = {"full context, G^(L) and o as its codes reconstruct them": own, **states}
     per = {k: ridge_r2(x, target, args.ridge, per_target=True) for k, x in states.items()}
+    if args.mlp_epochs:
+        per.update({f"{k} (MLP read-out)": mlp_r2(x, target, args.mlp_epochs, per_target=True)
+                    for k, x in states.items()})  # fmt: skip
     r2 = {k: float(v.mean()) for k, v in per.items()}
     gl_std = float(run.norm.std[lay.GL])
     gl_shift = args.gl_shift / gl_std if args.gl_shift else args.shift

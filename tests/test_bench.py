@@ -218,6 +218,12 @@ def test_context_probe_measures_what_the_context_adds(tiny_run):
     x = np.random.default_rng(0).normal(size=(400, 3))  # the probe: exact on a linear target
     assert cp.ridge_r2(x, x @ [[1.0], [2.0], [0.0]], 1e-6) == pytest.approx(1.0, abs=1e-4)
     assert cp.ridge_r2(x, np.random.default_rng(1).normal(size=(400, 1)), 1e-6) < 0.1
+    # the nonlinear read-out finds what no linear one can (a square), and not noise
+    sq = x[:, :1] ** 2
+    assert cp.ridge_r2(x, sq, 1e-6) < 0.1 and cp.mlp_r2(x, sq, epochs=60) > 0.8
+    assert cp.mlp_r2(x, np.random.default_rng(1).normal(size=(400, 1)), epochs=60) < 0.1
+    res = cp.main(cp.ProbeConfig(str(tiny_run), chunks=64, threads=1, mlp_epochs=2))
+    assert "full context (MLP read-out)" in res["r2"]
     assert (tiny_run / "eval/probe/probe.md").is_file()
     L, c = run.cfg.macro_len, run.cfg.context_len
     early, _, _ = cp.held_out_chunks(run.cfg, run.norm, 32, before=L)  # no real context yet
