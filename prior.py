@@ -394,8 +394,7 @@ class LatentModel:
         reconstruction of them from the codes; read only by a prior that reads them)."""
         x, dcache = self.rq.decode(ctx, pad, obs)
         if seen is None and self.prior.cfg.reads_seen:
-            f = self.rq.fields(x)
-            seen = torch.cat([f["GL"].unsqueeze(-1), f["obs"]], -1)
+            seen = x[..., self.rq.cfg.layout.seen]
         h, pcache = self.prior.context_state(obs, ctx, pad, seen)
         return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 

@@ -394,7 +394,9 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     def prior_batch(tokens, pad, valid, codes, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        known = norm.unnormalize(tokens[..., seen], seen.start, seen.stop)  # [G^(L), o], env units
+        known = None  # [G^(L), o] in env units, for a prior that reads them
+        if cfg.prior.reads_seen:
+            known = norm.unnormalize(tokens[..., seen], seen.start, seen.stop)
         return prior.loss(net, codes, pad, obs, valid & ~pad, known)
 
     def pr_step(net, rng, gen, B):

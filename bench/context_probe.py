@@ -106,8 +106,7 @@ def prior_state(run: config.Run, tokens, pad, blank: bool = False, own_seen: boo
     obs = tokens[:, c, lay.obs] * std + mean
     seen = run.norm.unnormalize(tokens[:, :c, lay.seen], lay.seen.start, lay.seen.stop)
     if own_seen:
-        f = rq.fields(rq.decode(codes, ctx_pad, obs)[0])
-        seen = torch.cat([f["GL"].unsqueeze(-1), f["obs"]], -1)
+        seen = rq.decode(codes, ctx_pad, obs)[0][..., lay.seen]
     return pr.context_state(obs, codes, ctx_pad, seen)[0]
 
 

@@ -51,35 +51,23 @@ class HistoryConfig:
     threads: int = 1
 
 
-def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t: int, k: int):
+def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int):
     """Features at step t of R episodes with logs obs ``(R, T+1, o)``, act ``(R, T, a)``, rew
-    ``(R, T)`` -> ``(R, o + k (o + a + 1))``: o_t, then (o, a, r) of steps t-1 .. t-k, zero
-    before the start."""
-    R = obs.shape[0]
-    parts = [obs[:, t]]
-    for j in range(1, k + 1):
-        s = t - j
-        if s < 0:
-            parts.append(np.zeros((R, obs.shape[2] + act.shape[2] + 1), np.float32))
-        else:
-            parts.append(np.c_[obs[:, s], act[:, s], rew[:, s, None]])
-    return np.concatenate(parts, -1).astype(np.float32)
+    ``(R, T)`` -> ``(R, o + k (o + a + 1))`` (or ``(R, n, ...)`` for steps t ``(n,)``): o_t,
+    then (o, a, r) of steps t-1 .. t-k, zero before the start."""
+    front = lambda x: np.concatenate([np.zeros((x.shape[0], k, *x.shape[2:]), x.dtype), x], 1)
+    O, A, Rw = front(obs), front(act), front(rew[..., None])
+    past = [np.concatenate([x[:, t + k - j] for x in (O, A, Rw)], -1) for j in range(1, k + 1)]
+    return np.concatenate([obs[:, t], *past], -1).astype(np.float32)
 
 
 def history_episodes(episodes: list[data.Episode], k: int) -> list[data.Episode]:
     """Episodes whose observations are the ``stack_history`` features at every step
-    (``fit_clone``'s input), built with shifted copies of each episode's logs."""
-    out = []
-    for e in episodes:
-        n = len(e.observations)
-        pad = lambda x: np.concatenate([np.zeros((k, *x.shape[1:]), np.float32), x])
-        O, A = pad(e.observations.astype(np.float32)), pad(e.actions.astype(np.float32))
-        Rw = pad(e.rewards.astype(np.float32)[:, None])
-        past = [np.c_[O[k - j : k - j + n], A[k - j : k - j + n], Rw[k - j : k - j + n]]
-                for j in range(1, k + 1)]  # fmt: skip
-        feats = np.concatenate([e.observations.astype(np.float32), *past], -1)
-        out.append(dataclasses.replace(e, observations=feats))
-    return out
+    (``fit_clone``'s input)."""
+    steps = lambda e: np.arange(len(e.observations))
+    return [dataclasses.replace(e, observations=stack_history(
+                e.observations[None], e.actions[None], e.rewards[None], steps(e), k)[0])
+            for e in episodes]  # fmt: skip
 
 
 @torch.no_grad()
@@ -92,7 +80,7 @@ def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True) -> 
     every = np.arange(len(seeds))
     for t in range(T):
         rew = hist.rew if rewards else np.zeros_like(hist.rew)
-        x = stack_history(hist.obs, hist.act, rew, t, k) if k else hist.obs[:, t]
+        x = stack_history(hist.obs, hist.act, rew, t, k)
         hist.step(batch, every, np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0), t)
         if batch.done.all():
             break
