@@ -147,6 +147,10 @@ class TrainConfig:
     """auto (cuda if available) | cpu | cuda."""
     threads: int = 0
     """torch CPU threads (0 = torch's default)."""
+    bf16: bool = False
+    """Train both stages under bf16 autocast (matmuls and attention in bf16, fp32 weights,
+    optimizer, losses and code assignment); validation, encoding for stage 2 and planning
+    stay fp32. ~1.5x per step on CPUs with AMX (docs/benchmarks.md)."""
     log_every: int = 50
     val_every: int = 500
     ckpt_every: int = 500

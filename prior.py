@@ -137,6 +137,7 @@ def prior_nll(logits: torch.Tensor, codes: torch.Tensor, mask: torch.Tensor) -> 
     position, summed over depths; the loss), ``nll_d{l}`` per depth, ``bits_per_code``,
     and ``per_position`` ``(T,)`` (mean NLL at each chunk position, for analysis).
     """
+    logits = logits.float()  # the loss in fp32, also under bf16 autocast
     nll = F.cross_entropy(logits.flatten(0, -2), codes.flatten(), reduction="none")
     nll = nll.view(codes.shape) * mask.unsqueeze(-1)  # (B, T, D)
     n = mask.sum().clamp(min=1)

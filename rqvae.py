@@ -101,7 +101,7 @@ def residual_quantize(z: torch.Tensor, codebook: torch.Tensor, depth: int):
     ``(D, ..., d)`` (``z_hat^(1..D)``), residuals ``(D, ..., d)`` (``r^(0..D-1)``, the inputs
     each depth quantized). Gradients are not passed here; see ``straight_through``.
     """
-    residual = z.detach()
+    residual = z.detach().float()  # codes from fp32 distances, also under bf16 autocast
     codes, partial, residuals = [], [], []
     total = torch.zeros_like(residual)
     flat = residual.reshape(-1, residual.shape[-1])
@@ -109,7 +109,9 @@ def residual_quantize(z: torch.Tensor, codebook: torch.Tensor, depth: int):
     for _ in range(depth):
         # argmin_k ||r - e_k||^2 = argmin_k (||e_k||^2 - 2 r.e_k): ||r||^2 is the same for
         # every k, so one fused matmul-add gives the codes
-        k = torch.addmm(sq, flat, codebook.t(), alpha=-2).argmin(-1).view(residual.shape[:-1])
+        with torch.autocast(flat.device.type, enabled=False):
+            d2 = torch.addmm(sq, flat, codebook.t(), alpha=-2)
+        k = d2.argmin(-1).view(residual.shape[:-1])
         e = codebook[k]
         residuals.append(residual)
         total = total + e
@@ -141,6 +143,7 @@ def rqvae_loss(x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_
     the per-field MSE).
     """
     n = valid.sum().clamp(min=1)
+    x_hat, z = x_hat.float(), z.float()  # the loss in fp32, also under bf16 autocast
     err = (x_hat - x).pow(2)  # (B, T, F)
     w = token_weights(valid, alpha_tail, alpha_ctx)
     recon = (w * err.mean(-1)).sum() / n
@@ -239,6 +242,24 @@ class Pass:
     logs: dict
 
 
+def attention(q, k, v, mask=None, dropout_p: float = 0.0) -> torch.Tensor:
+    """softmax(q k^T / sqrt(hs) + causal mask) v. q ``(B, nh, T, hs)``, k / v ``(B, nh, P + T,
+    hs)``; ``mask`` ``(T, P + T)`` bool (True = attend), None = causal with no prefix.
+
+    torch's fused kernel, except for bf16 on the CPU (training under ``--bf16``), where the
+    three-op formula is 2x faster over our 8 tokens (the flash kernel's blocks are sized for
+    long sequences; ``bench/train_throughput.py``)."""
+    if q.dtype != torch.bfloat16 or q.device.type != "cpu":
+        causal = mask is None
+        return F.scaled_dot_product_attention(q, k, v, mask, dropout_p, is_causal=causal)
+    T, S = q.shape[-2], k.shape[-2]
+    if mask is None:
+        mask = torch.ones(T, S, dtype=torch.bool, device=q.device).tril()
+    att = (q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5
+    att = att.masked_fill(~mask, float("-inf")).softmax(-1)
+    return F.dropout(att, dropout_p) @ v
+
+
 class Block(nn.Module):
     """A nanoGPT Transformer block. With ``past`` (the keys/values of a prefix, from an
     earlier call) the new positions attend causally to prefix + themselves: the planner
@@ -268,14 +289,7 @@ class Block(nn.Module):
                 torch.arange(P + T, device=x.device)
                 <= P + torch.arange(T, device=x.device)[:, None]
             )
-        y = F.scaled_dot_product_attention(
-            q,
-            k,
-            v,
-            attn_mask=mask,
-            is_causal=P == 0,
-            dropout_p=self.dropout if self.training else 0.0,
-        )  # (B, nh, T, hs)
+        y = attention(q, k, v, mask, self.dropout if self.training else 0.0)  # (B, nh, T, hs)
         x = x + self.drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
         x = x + self.drop(self.mlp(self.ln2(x)))
         return x, (k, v)

@@ -215,7 +215,8 @@ def train_stage(job: Job, name: str, model, step_fn, val_fn, s: StageConfig, sav
         model.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(step, s)
-        loss, logs = step_fn(net, rng, gen, s.batch_size)
+        with torch.autocast(torch.device(device).type, torch.bfloat16, enabled=cfg.bf16):
+            loss, logs = step_fn(net, rng, gen, s.batch_size)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         logs["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, s.grad_clip)
@@ -402,8 +403,9 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)
         tokens, pad, valid = to(sampler.chunk_of(idx))
-        if not use_table:
-            codes = rq.encode(tokens, pad)
+        if not use_table:  # fp32 under --bf16 too: the codes the planner will see
+            with torch.autocast(torch.device(device).type, enabled=False):
+                codes = rq.encode(tokens, pad)
         else:
             if "codes" not in table:
                 table["codes"] = encode_all(rq, sampler, device, show=ranks.main)
