@@ -274,6 +274,10 @@ REMOVED = {"PlannerConfig": {"value_scale": 0.0}}
 code now does (value_scale 0: plain min-max). Older config.json files that hold that value
 still load; any other value is the "unknown setting" error, since the run relied on it."""
 
+ADDED = {"TrainConfig": {"bf16": False}}
+"""Settings added since runs were written, per config class, with the value those runs were
+made with where it is not today's default (they trained in fp32)."""
+
 
 def from_dict(cls, d, where: str):
     """A dataclass from its ``asdict`` (JSON lists back to tuples, sections recursively).
@@ -286,6 +290,7 @@ def from_dict(cls, d, where: str):
     names = [f.name for f in dataclasses.fields(cls)]
     gone = REMOVED.get(cls.__name__, {})  # settings removed since, at the value now built in
     d = {k: v for k, v in d.items() if not (k in gone and v == gone[k])}
+    d = {**ADDED.get(cls.__name__, {}), **d}
     missing, unknown = [n for n in names if n not in d], [k for k in d if k not in names]
     sections = [n for n in missing if dataclasses.is_dataclass(hints[n])]
     if sections or unknown:

@@ -454,6 +454,7 @@ MODEL_FIELDS = (
     "context_len",
     "gamma",
     "absorbing",
+    "bf16",
     "rqvae",
     "prior",
     "stage1",

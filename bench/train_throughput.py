@@ -2,6 +2,7 @@
 
     python bench/train_throughput.py [--env hopper] [--preset cpu] [--steps 300] [--threads 1]
     python bench/train_throughput.py --profile          # + the top operators of each stage
+    python bench/train_throughput.py --bf16 --out bench/results/train_throughput_bf16.json
 
 Runs ``train.fit`` itself (the real loop: sampling, forward, backward, clipping, AdamW, the
 periodic logs and validation) for ``--steps`` steps per stage and times each stage, then
@@ -39,14 +40,16 @@ class ThroughputConfig:
     threads: int = 1
     profile: bool = False
     """Also profile 20 steps of each stage and print the top operators (self CPU time)."""
+    bf16: bool = False
+    """Train under bf16 autocast (``train.py --bf16``)."""
     repo: str = ""
     """Measure the code of this checkout instead (e.g. a worktree of an older commit)."""
     out: str = "bench/results/train_throughput.json"
     data_dir: str = "data"
 
 
-def matmul_gflops(repeats: int = 200) -> float:
-    a, b = torch.randn(2048, 128), torch.randn(128, 384)
+def matmul_gflops(repeats: int = 200, dtype=torch.float32) -> float:
+    a, b = torch.randn(2048, 128, dtype=dtype), torch.randn(128, 384, dtype=dtype)
     a @ b
     t0 = time.perf_counter()
     for _ in range(repeats):
@@ -92,6 +95,8 @@ def main(args: ThroughputConfig):
     def fresh():
         cfg = config.preset_config(args.preset, args.env)
         cfg.data_dir, cfg.ckpt_every = base.data_dir, 10**9
+        if args.bf16:
+            cfg.bf16 = True
         return cfg
 
     # FLOPs per step: a 10-step minus a 5-step run, per stage
@@ -110,6 +115,7 @@ def main(args: ThroughputConfig):
     mm = matmul_gflops()
     seconds = run_fit(train, fresh(), episodes, args.steps)
     mm = (mm + matmul_gflops()) / 2
+    mm16 = matmul_gflops(dtype=torch.bfloat16)  # what AMX gives a bf16 matmul
     full = fresh()
     rows = {}
     for name, s_cfg in (("rqvae", full.stage1), ("prior", full.stage2)):
@@ -122,8 +128,9 @@ def main(args: ThroughputConfig):
             "projected_stage_min": s_cfg.steps * per_step / 60,
             "preset_steps": s_cfg.steps,
         }
-    result = {"repo": str(root), "env": args.env, "preset": args.preset,
+    result = {"repo": str(root), "env": args.env, "preset": args.preset, "bf16": args.bf16,
               "threads": args.threads, "steps": args.steps, "matmul_gflops": mm,
+              "matmul_gflops_bf16": mm16,
               "stages": rows}  # fmt: skip
     try:
         import subprocess
@@ -135,7 +142,8 @@ def main(args: ThroughputConfig):
         pass
     print(
         f"{root} ({result.get('commit', '?')}), {args.env} {args.preset}, "
-        f"{args.threads} thread(s); plain 2048x128x384 matmul {mm:.0f} GFLOP/s"
+        f"{args.threads} thread(s){', bf16 autocast' if args.bf16 else ''}; plain 2048x128x384 "
+        f"matmul {mm:.0f} GFLOP/s (bf16: {mm16:.0f})"
     )
     print("| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | stage at preset steps (min) |")
     print("|---|---|---|---|---|---|")

@@ -48,14 +48,16 @@ def test_pipeline_trains_plans_and_reports(tiny_data, tmp_path):
     assert list(run.glob("events.out.tfevents*"))  # TensorBoard logs
 
 
-def test_seeded_runs_are_reproducible(tiny_data, tmp_path):
-    a = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--skip-eval")))[0]
-    b = train.main(train.parse(tiny_args(tiny_data, tmp_path / "b", "--skip-eval")))[0]
+@pytest.mark.parametrize("precision", ["--no-bf16", "--bf16"])
+def test_seeded_runs_are_reproducible(tiny_data, tmp_path, precision):
+    a = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--skip-eval", precision)))
+    b = train.main(train.parse(tiny_args(tiny_data, tmp_path / "b", "--skip-eval", precision)))
     for f in ("rqvae.pt", "prior.pt"):
-        sa = torch.load(a / f, weights_only=True)["model"]["model"]
-        sb = torch.load(b / f, weights_only=True)["model"]["model"]
+        sa = torch.load(a[0] / f, weights_only=True)["model"]["model"]
+        sb = torch.load(b[0] / f, weights_only=True)["model"]["model"]
         for k in sa:
             assert torch.equal(sa[k], sb[k]), (f, k)
+            assert not sa[k].is_floating_point() or sa[k].dtype == torch.float32, k
 
 
 def test_resume_continues_a_killed_run(tiny_data, tmp_path, monkeypatch):
@@ -191,6 +193,13 @@ def test_a_run_folder_with_a_broken_config_is_one_clear_error(tiny_data, tmp_pat
     (run / "config.json").write_text(json.dumps(saved))
     with pytest.raises(ValueError, match="unknown 'value_scale'"):
         config.load_config(run)
+    saved["planner"]["value_scale"] = 0.0
+    for written, read in ((True, True), (False, False), (None, False)):  # None: an older run
+        saved.pop("bf16", None)
+        if written is not None:
+            saved["bf16"] = written
+        (run / "config.json").write_text(json.dumps(saved))
+        assert config.load_config(run).bf16 is read  # runs from before --bf16 trained in fp32
     del saved["planner"]
     (run / "config.json").write_text(json.dumps(saved))
     r = cli("evaluate.py", "--checkpoint", str(run))

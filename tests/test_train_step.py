@@ -155,3 +155,61 @@ def test_fused_adamw_takes_the_plain_step():
             opt.step()
     for pa, pb in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(pa, pb)
+
+
+@pytest.mark.parametrize("prefix", [0, 3])
+def test_bf16_attention_is_the_fused_kernel(prefix):
+    """The three-op formula used for bf16 on the CPU = torch's kernel on the same numbers."""
+    torch.manual_seed(0)
+    T = 5
+    q = torch.randn(8, 2, T, 16).bfloat16()
+    k, v = (torch.randn(8, 2, prefix + T, 16).bfloat16() for _ in range(2))
+    mask = None
+    if prefix:
+        mask = torch.arange(prefix + T) <= prefix + torch.arange(T)[:, None]
+    got = rqvae.attention(q, k, v, mask)
+    assert got.dtype == torch.bfloat16
+    ref = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), mask,
+                                         is_causal=mask is None)  # fmt: skip
+    torch.testing.assert_close(got.float(), ref, atol=2e-2, rtol=2e-2)
+
+
+def close_grads(grads, grads_ref, cos_min=0.99):
+    """bf16 gradients point where the fp32 ones do (cosine per tensor) with the same norm."""
+    for g, g_ref in zip(grads, grads_ref):
+        if g_ref is None or g_ref.norm() < 1e-6:
+            continue
+        cos = F.cosine_similarity(g.flatten().float(), g_ref.flatten(), 0)
+        assert cos > cos_min, cos
+        assert abs(g.norm() / g_ref.norm() - 1) < 0.05
+
+
+def test_bf16_steps_match_fp32(sampler):
+    """--bf16 computes both stages' losses and gradients within bf16's rounding of fp32."""
+    cfg, pcfg = tiny(2)
+    torch.manual_seed(0)
+    rq = rqvae.RQVAE(cfg, sampler.normalizer.mean, sampler.normalizer.std).train()
+    ch = sampler.sample(64, np.random.default_rng(0))
+    rq.init_codebook(ch.tokens, ch.pad, ch.valid, torch.Generator().manual_seed(0))
+    params = list(rq.parameters())
+    loss_ref, out_ref = rq(ch.tokens, ch.pad, ch.valid)
+    grads_ref = torch.autograd.grad(loss_ref, params, allow_unused=True)
+    with torch.autocast("cpu", torch.bfloat16):
+        loss, out = rq(ch.tokens, ch.pad, ch.valid)
+    assert loss.dtype == torch.float32 and out.residuals.dtype == torch.float32
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    assert (out.codes == out_ref.codes).float().mean() > 0.95  # bf16 moves a few boundaries
+    torch.testing.assert_close(loss, loss_ref, rtol=2e-2, atol=0)
+    close_grads(grads, grads_ref)
+
+    pr = prior.build(pcfg).train()
+    codes = rq.encode(ch.tokens, ch.pad)
+    obs = ch.tokens[:, 3, cfg.layout.obs]
+    mask = ch.valid & ~ch.pad
+    ref = prior.loss(pr, codes, ch.pad, obs, mask)["nll"]
+    g_ref = torch.autograd.grad(ref, list(pr.parameters()))
+    with torch.autocast("cpu", torch.bfloat16):
+        nll = prior.loss(pr, codes, ch.pad, obs, mask)["nll"]
+    assert nll.dtype == torch.float32
+    torch.testing.assert_close(nll, ref, rtol=1e-2, atol=0)
+    close_grads(torch.autograd.grad(nll, list(pr.parameters())), g_ref)
