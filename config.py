@@ -147,10 +147,14 @@ class TrainConfig:
     """auto (cuda if available) | cpu | cuda."""
     threads: int = 0
     """torch CPU threads (0 = torch's default)."""
-    bf16: bool = False
-    """Train both stages under bf16 autocast (matmuls and attention in bf16, fp32 weights,
-    optimizer, losses and code assignment); validation, encoding for stage 2 and planning
-    stay fp32. ~1.5x per step on CPUs with AMX (docs/benchmarks.md)."""
+    bf16: bool = True
+    """Train both stages under bf16 autocast (matmuls and attention in bf16; fp32 weights,
+    optimizer, losses and code assignment); validation, stage 2's codes and planning stay
+    fp32. ~1.5x per step on a CPU with bf16 units (AMX / AVX512-BF16; docs/benchmarks.md);
+    --no-bf16 on one without them, where bf16 is emulated and slower."""
+    compile: bool = True
+    """torch.compile the loss of each training step (the same math, fused; ~1.3x on top of
+    bf16; about 20 s of compiling per stage; off under torchrun and in the tiny preset)."""
     log_every: int = 50
     val_every: int = 500
     ckpt_every: int = 500
@@ -179,7 +183,7 @@ TRAIN_PRESETS = {
     "tiny": dict(stage1=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),
                  stage2=dict(steps=30, batch_size=32, lr=1e-3, warmup=5),
                  eval=dict(episodes=1, max_steps=30), log_every=10, val_every=15,
-                 ckpt_every=15),
+                 ckpt_every=15, compile=False),
 }  # fmt: skip
 
 

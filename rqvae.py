@@ -375,6 +375,15 @@ class RQVAE(nn.Module):
         the training step calls ``codebook_step`` with the pass afterwards."""
         cfg = self.cfg
         real = valid & ~pad
+        loss, logs, codes, residuals, x_hat = self.losses(tokens, pad, valid)
+        logs.update(field_errors(x_hat, tokens, valid, cfg.layout))
+        logs.update(code_usage(codes, real, cfg.codebook_size))
+        return loss, Pass(codes, residuals, real, x_hat, logs)
+
+    def losses(self, tokens, pad, valid):
+        """The tensor part of ``forward`` (no host syncs, so ``train.py`` can hand it to
+        ``torch.compile``) -> (loss, loss parts, codes, residuals, x_hat detached)."""
+        cfg = self.cfg
         z = self.encode_z(tokens, pad)
         codes, partial, residuals = residual_quantize(z, self.codebook, cfg.depth)
         z_q = straight_through(z, partial[-1])
@@ -382,9 +391,7 @@ class RQVAE(nn.Module):
         loss, logs = rqvae_loss(
             x_hat, tokens, valid, z, partial, cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps
         )
-        logs.update(field_errors(x_hat.detach(), tokens, valid, cfg.layout))
-        logs.update(code_usage(codes, real, cfg.codebook_size))
-        return loss, Pass(codes, residuals, real, x_hat.detach(), logs)
+        return loss, logs, codes, residuals, x_hat.detach()
 
     @torch.no_grad()
     def codebook_step(self, out: Pass, generator=None) -> int:

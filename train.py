@@ -336,6 +336,36 @@ def train_one(cfg: TrainConfig, ranks: Ranks | None = None, device=None) -> Path
     return fit(cfg, config.load_episodes(cfg), ranks, device)
 
 
+def cpu_has_bf16() -> bool:
+    """Native bf16 matmuls on this CPU (torch's own probe; True if torch cannot tell)."""
+    probe = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
+    return probe is None or bool(probe())
+
+
+def compiled(fn, what: str):
+    """``torch.compile(fn)`` for the training steps; with gradients off (validation, encoding)
+    ``fn`` itself runs. If the first compiled call fails (e.g. no C++ compiler), a warning
+    and ``fn`` from then on: the same math, only slower."""
+    fast, works = torch.compile(fn, dynamic=False), None
+
+    def call(*args, **kw):
+        nonlocal works
+        if works is False or not torch.is_grad_enabled():
+            return fn(*args, **kw)
+        if works:
+            return fast(*args, **kw)
+        try:
+            out, works = fast(*args, **kw), True
+        except Exception as e:  # any compiler failure; fn re-raises real errors
+            why = (str(e).splitlines() or [""])[0]
+            print(f"warning: torch.compile of {what} failed ({type(e).__name__}: {why}); "
+                  "training eagerly (--no-compile)")  # fmt: skip
+            out, works = fn(*args, **kw), False
+        return out
+
+    return call
+
+
 def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None) -> Path:
     """Both stages on ``episodes`` into a new run directory (or ``cfg.resume``)."""
     ranks = ranks or Ranks()
@@ -350,6 +380,8 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     val_sampler = data.ChunkSampler(val_eps or train_eps, L, c, g, norm, cfg.absorbing)
     val_chunk = val_sampler.sample(2048, np.random.default_rng(12345))
     st = data.dataset_stats(episodes)
+    if ranks.main and cfg.bf16 and device == "cpu" and not cpu_has_bf16():
+        print("warning: this CPU has no bf16 units (AMX / AVX512-BF16): --no-bf16 trains faster")
     if ranks.main:
         print(
             f"{cfg.env} {cfg.dataset}: {st['episodes']} episodes, {st['transitions']} steps "
@@ -367,8 +399,11 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     saved = {"normalizer": norm.state_dict(), "dataset": cfg.dataset}
     to = lambda ch: (ch.tokens.to(device), ch.pad.to(device), ch.valid.to(device))
 
-    # stage 1: RQ-VAE
+    # stage 1: RQ-VAE. torch.compile only in one process: DDP syncs gradients in its forward
+    fast = cfg.compile and ranks.world == 1
     rq = rqvae.RQVAE(cfg.rqvae, norm.mean, norm.std).to(device)
+    if fast:  # the model's forward calls its losses; logs and the codebook step stay eager
+        rq.losses = compiled(rq.losses, "the RQ-VAE's losses")
 
     def rq_step(net, rng, gen, B):
         return rqvae.training_forward(rq, *to(sampler.sample(B, rng)), gen, net)
@@ -387,29 +422,23 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     std_o = torch.as_tensor(norm.std[o], device=device)
     val_tokens, val_pad, val_valid = to(val_chunk)
     val_codes = rq.encode(val_tokens, val_pad)
-    # every chunk's codes encoded once when the stage draws at least twice as many chunks as
-    # there are (built at the first step, never if the stage is already trained); else the
-    # encoder runs on each batch
-    use_table = cfg.stage2.steps * cfg.stage2.batch_size >= 2 * len(sampler)
-    table = {}
+    # each chunk's codes are encoded the first time a batch draws it, then looked up
+    table = CodeTable(len(sampler), cfg.rqvae.codebook_size)
+
+    pr_loss = compiled(prior.loss, "the prior's loss") if fast else prior.loss
 
     def prior_batch(tokens, pad, valid, codes, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
         known = None  # [G^(L), o] in env units, for a prior that reads them
         if cfg.prior.reads_seen:
             known = norm.unnormalize(tokens[..., seen], seen.start, seen.stop)
-        return prior.loss(net, codes, pad, obs, valid & ~pad, known)
+        return pr_loss(net, codes, pad, obs, valid & ~pad, known)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)
         tokens, pad, valid = to(sampler.chunk_of(idx))
-        if not use_table:  # fp32 under --bf16 too: the codes the planner will see
-            with torch.autocast(torch.device(device).type, enabled=False):
-                codes = rq.encode(tokens, pad)
-        else:
-            if "codes" not in table:
-                table["codes"] = encode_all(rq, sampler, device, show=ranks.main)
-            codes = table["codes"][idx].to(device).long()
+        with torch.autocast(torch.device(device).type, enabled=False):
+            codes = table.codes(rq, idx, tokens, pad)  # fp32: the codes the planner will see
         out = prior_batch(tokens, pad, valid, codes, net)
         return out["nll"], out
 
@@ -421,26 +450,31 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     return run
 
 
-@torch.no_grad()
-def encode_all(
-    rq: rqvae.RQVAE, sampler: data.ChunkSampler, device, batch: int = 4096, show: bool = True
-) -> torch.Tensor:
-    """The frozen RQ-VAE's codes of every chunk the sampler can draw -> ``(len(sampler), T,
-    D)`` int16 (int32 for K > 2^15) on the CPU, indexed like ``sampler.chunk_of``.
+class CodeTable:
+    """The frozen RQ-VAE's codes of the chunks stage 2 has drawn, indexed like
+    ``sampler.chunk_of``: a batch encodes only its chunks not drawn before. A chunk's codes
+    depend only on the chunk, so this is per-batch encoding without the repeats (the ``cpu``
+    preset's 6000 x 256 draws from Hopper's 1M chunks encode 0.78M, not 1.5M). Int16 on the
+    CPU (int32 for K > 2^15): 16 MB for Hopper's 1M chunks at D = 1."""
 
-    A chunk's codes depend only on the chunk, so stage 2 looks its targets up here instead
-    of running the encoder on every batch when its steps draw at least twice as many chunks
-    as there are (e.g. 24k steps of batch 256 on Hopper's 1M; the ``cpu`` preset's 6k steps
-    draw 1.5M, where the table would cost as much as it saves)."""
-    n, out = len(sampler), None
-    dtype = torch.int16 if rq.cfg.codebook_size <= 2**15 else torch.int32
-    for i in tqdm(range(0, n, batch), desc="codes", unit="batch", disable=not show):
-        ch = sampler.chunk_of(np.arange(i, min(i + batch, n)))
-        codes = rq.encode(ch.tokens.to(device), ch.pad.to(device)).to("cpu", dtype)
-        if out is None:
-            out = torch.empty((n, *codes.shape[1:]), dtype=dtype)
-        out[i : i + len(codes)] = codes
-    return out
+    def __init__(self, n: int, codebook_size: int):
+        self.dtype = torch.int16 if codebook_size <= 2**15 else torch.int32
+        self.n, self.table, self.have = n, None, torch.zeros(n, dtype=torch.bool)
+
+    @torch.no_grad()
+    def codes(self, rq: rqvae.RQVAE, idx, tokens, pad) -> torch.Tensor:
+        """Chunk indices ``idx`` ``(B,)`` and their tokens ``(B, T, F)`` / pad ``(B, T)`` on the
+        model's device -> codes ``(B, T, D)`` long, on that device."""
+        idx = torch.as_tensor(idx)
+        new = ~self.have[idx]
+        if bool(new.any()):
+            fresh = new.to(tokens.device)
+            got = rq.encode(tokens[fresh], pad[fresh]).to("cpu", self.dtype)
+            if self.table is None:
+                self.table = torch.zeros((self.n, *got.shape[1:]), dtype=self.dtype)
+            self.table[idx[new]] = got
+            self.have[idx[new]] = True
+        return self.table[idx].to(tokens.device).long()
 
 
 MODEL_FIELDS = (

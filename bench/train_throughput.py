@@ -2,7 +2,7 @@
 
     python bench/train_throughput.py [--env hopper] [--preset cpu] [--steps 300] [--threads 1]
     python bench/train_throughput.py --profile          # + the top operators of each stage
-    python bench/train_throughput.py --bf16 --out bench/results/train_throughput_bf16.json
+    python bench/train_throughput.py --no-bf16 --out bench/results/train_throughput_fp32.json
 
 Runs ``train.fit`` itself (the real loop: sampling, forward, backward, clipping, AdamW, the
 periodic logs and validation) for ``--steps`` steps per stage and times each stage, then
@@ -10,8 +10,11 @@ reports per stage: steps/s and chunks/s, the model FLOPs of one step (``torch.ut
 flop_counter``: matmuls and attention, counted as the difference between a 10-step and a
 5-step run, so that one-time work cancels), the achieved GFLOP/s, and a plain
 2048x128x384 matmul's GFLOP/s on the same threads for scale, and the stage's time at the
-preset's full steps (steps x per-step; a stage-2 code table, ``train.encode_all``, that
-only long runs build, is not counted).
+preset's full steps (per-step x steps + the first steps). The first ``--warm`` steps
+(``torch.compile`` compiles in the first one) are timed apart. Stage 2 encodes only the
+chunks it has not drawn before (``train.CodeTable``); a short run draws few repeats, while
+about half of the preset's 6000 x 256 draws from Hopper's 1M chunks are repeats, so its
+projection is pessimistic.
 
 Measure a change before / after back to back on the same machine: check the old commit out
 into a worktree and run this file from there (``--repo``). The script only calls functions
@@ -40,8 +43,12 @@ class ThroughputConfig:
     threads: int = 1
     profile: bool = False
     """Also profile 20 steps of each stage and print the top operators (self CPU time)."""
-    bf16: bool = False
-    """Train under bf16 autocast (``train.py --bf16``)."""
+    warm: int = 20
+    """Steps run before the timed ones (compiling, first allocations), timed apart."""
+    compile: bool = True
+    """torch.compile the losses (``train.py``'s default; ``--no-compile``: eager)."""
+    bf16: bool = True
+    """Train under bf16 autocast (``train.py``'s default; ``--no-bf16``: fp32)."""
     repo: str = ""
     """Measure the code of this checkout instead (e.g. a worktree of an older commit)."""
     out: str = "bench/results/train_throughput.json"
@@ -57,17 +64,27 @@ def matmul_gflops(repeats: int = 200, dtype=torch.float32) -> float:
     return 2 * 2048 * 128 * 384 * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def run_fit(train, cfg, episodes, steps, wrap=None):
+def run_fit(train, cfg, episodes, steps, wrap=None, warm: int = 0):
     """``train.fit`` with ``steps`` per stage in a temporary run folder; ``wrap(name)``
-    gives a context manager to run each stage in. -> {stage: seconds}."""
-    seconds, real_stage = {}, train.train_stage
+    gives a context manager to run each stage in. -> {stage: seconds after the first
+    ``warm`` steps}, {stage: seconds of those first steps (compiling, first allocations)}."""
+    seconds, first, real_stage = {}, {}, train.train_stage
 
     def timed_stage(*a, **k):
         name = next(x for x in a if isinstance(x, str))  # the stage's name, in any version
+        a, calls, step_fn = list(a), [0], a[3]  # train_stage(job, name, model, step_fn, ...)
+
+        def counted(*sa, **sk):
+            if calls[0] == warm:
+                first[name] = time.perf_counter() - t0
+            calls[0] += 1
+            return step_fn(*sa, **sk)
+
+        a[3] = counted
         with wrap(name) if wrap else contextlib.nullcontext():
             t0 = time.perf_counter()
             real_stage(*a, **k)
-            seconds[name] = time.perf_counter() - t0
+            seconds[name] = time.perf_counter() - t0 - first.get(name, 0.0)
 
     cfg.stage1.steps = cfg.stage2.steps = steps
     cfg.stage1.warmup = cfg.stage2.warmup = min(cfg.stage1.warmup, steps)
@@ -78,7 +95,7 @@ def run_fit(train, cfg, episodes, steps, wrap=None):
             train.fit(cfg, episodes)
     finally:
         train.train_stage = real_stage
-    return seconds
+    return seconds, first
 
 
 def main(args: ThroughputConfig):
@@ -92,11 +109,11 @@ def main(args: ThroughputConfig):
     base.data_dir = str(Path(args.data_dir).resolve())
     episodes = config.load_episodes(base)
 
-    def fresh():
+    def fresh(compile=args.compile):
         cfg = config.preset_config(args.preset, args.env)
         cfg.data_dir, cfg.ckpt_every = base.data_dir, 10**9
-        if args.bf16:
-            cfg.bf16 = True
+        # (an older commit's config has neither field: it trains fp32, eagerly)
+        cfg.bf16, cfg.compile = args.bf16, compile
         return cfg
 
     # FLOPs per step: a 10-step minus a 5-step run, per stage
@@ -108,12 +125,12 @@ def main(args: ThroughputConfig):
             counters[name] = FlopCounterMode(display=False)
             return counters[name]
 
-        run_fit(train, fresh(), episodes, n, wrap)
+        run_fit(train, fresh(compile=False), episodes, n, wrap)  # the same math, counted eagerly
         totals[n] = {name: fc.get_total_flops() for name, fc in counters.items()}
     flops = {k: (totals[10][k] - totals[5][k]) / 5 for k in totals[10]}
 
     mm = matmul_gflops()
-    seconds = run_fit(train, fresh(), episodes, args.steps)
+    seconds, first = run_fit(train, fresh(), episodes, args.steps + args.warm, warm=args.warm)
     mm = (mm + matmul_gflops()) / 2
     mm16 = matmul_gflops(dtype=torch.bfloat16)  # what AMX gives a bf16 matmul
     full = fresh()
@@ -125,10 +142,12 @@ def main(args: ThroughputConfig):
             "chunks_per_s": s_cfg.batch_size / per_step,
             "gflop_per_step": flops[name] / 1e9,
             "achieved_gflops": flops[name] / 1e9 / per_step,
-            "projected_stage_min": s_cfg.steps * per_step / 60,
+            "first_steps_s": first[name],
+            "projected_stage_min": (s_cfg.steps * per_step + first[name]) / 60,
             "preset_steps": s_cfg.steps,
         }
     result = {"repo": str(root), "env": args.env, "preset": args.preset, "bf16": args.bf16,
+              "compile": args.compile, "warm": args.warm,
               "threads": args.threads, "steps": args.steps, "matmul_gflops": mm,
               "matmul_gflops_bf16": mm16,
               "stages": rows}  # fmt: skip
@@ -142,15 +161,16 @@ def main(args: ThroughputConfig):
         pass
     print(
         f"{root} ({result.get('commit', '?')}), {args.env} {args.preset}, "
-        f"{args.threads} thread(s){', bf16 autocast' if args.bf16 else ''}; plain 2048x128x384 "
+        f"{args.threads} thread(s){', bf16 autocast' if args.bf16 else ''}"
+        f"{', compiled' if args.compile else ''}; plain 2048x128x384 "
         f"matmul {mm:.0f} GFLOP/s (bf16: {mm16:.0f})"
     )
-    print("| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | stage at preset steps (min) |")
-    print("|---|---|---|---|---|---|")
+    print(f"| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | first {args.warm} steps (s) | "
+          "stage at preset steps (min) |\n|---|---|---|---|---|---|---|")  # fmt: skip
     for name, r in rows.items():
         print(
             f"| {name} | {r['steps_per_s']:.2f} | {r['chunks_per_s']:.0f} | "
-            f"{r['gflop_per_step']:.2f} | {r['achieved_gflops']:.1f} | "
+            f"{r['gflop_per_step']:.2f} | {r['achieved_gflops']:.1f} | {r['first_steps_s']:.1f} | "
             f"{r['projected_stage_min']:.1f} ({r['preset_steps']} steps) |"
         )
     if args.profile:
@@ -161,7 +181,8 @@ def main(args: ThroughputConfig):
 
 
 def profile(train, fresh, episodes, steps: int = 20, top: int = 12) -> dict:
-    """The top operators by self CPU time over ``steps`` steps of each stage."""
+    """The top operators by self CPU time over ``steps`` steps of each stage (eager, so that
+    the operators have their names; ``--compile`` fuses the small ones)."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
@@ -171,7 +192,7 @@ def profile(train, fresh, episodes, steps: int = 20, top: int = 12) -> dict:
         profs[name] = torch_profile(activities=[ProfilerActivity.CPU])
         return profs[name]
 
-    run_fit(train, fresh(), episodes, steps, wrap)
+    run_fit(train, fresh(compile=False), episodes, steps, wrap)  # eager: op names
     out = {}
     for name, p in profs.items():
         events = sorted(p.key_averages(), key=lambda e: -e.self_cpu_time_total)

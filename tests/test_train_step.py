@@ -133,11 +133,20 @@ def test_stage2_code_table_is_per_batch_encoding(sampler):
     cfg, _ = tiny(2)
     torch.manual_seed(0)
     rq = rqvae.RQVAE(cfg, sampler.normalizer.mean, sampler.normalizer.std).eval()
-    table = train.encode_all(rq, sampler, "cpu", batch=100, show=False)
-    assert table.shape == (len(sampler), cfg.seq_len, 2) and table.dtype == torch.int16
-    idx = sampler.sample_index(64, np.random.default_rng(3))
-    ch = sampler.chunk_of(idx)
-    assert torch.equal(table[idx].long(), rq.encode(ch.tokens, ch.pad))
+    table = train.CodeTable(len(sampler), cfg.codebook_size)
+    rng, calls = np.random.default_rng(3), []
+    real_encode = rq.encode
+    rq.encode = lambda t, p: calls.append(len(t)) or real_encode(t, p)
+    seen = set()
+    for _ in range(5):  # batches that repeat earlier chunks (and chunks within a batch)
+        idx = sampler.sample_index(64, rng)
+        idx[:4] = idx[4]
+        ch = sampler.chunk_of(idx)
+        got = table.codes(rq, idx, ch.tokens, ch.pad)
+        assert got.dtype == torch.long and torch.equal(got, real_encode(ch.tokens, ch.pad))
+        assert calls[-1] == sum(i not in seen for i in idx)  # only the chunks not drawn before
+        seen.update(idx.tolist())
+    assert table.table.dtype == torch.int16 and table.table.shape == (len(sampler), 5, 2)
 
 
 def test_fused_adamw_takes_the_plain_step():
@@ -213,3 +222,52 @@ def test_bf16_steps_match_fp32(sampler):
     assert nll.dtype == torch.float32
     torch.testing.assert_close(nll, ref, rtol=1e-2, atol=0)
     close_grads(torch.autograd.grad(nll, list(pr.parameters())), g_ref)
+
+
+def test_compiled_losses_are_the_eager_ones(sampler):
+    """train.py --compile: torch.compile of both stages' losses, the same numbers and
+    gradients; validation (no gradients) runs eagerly."""
+    cfg, pcfg = tiny(2)
+    torch.manual_seed(0)
+    rq = rqvae.RQVAE(cfg, sampler.normalizer.mean, sampler.normalizer.std).train()
+    ch = sampler.sample(64, np.random.default_rng(0))
+    rq.init_codebook(ch.tokens, ch.pad, ch.valid, torch.Generator().manual_seed(0))
+    fast = train.compiled(rq.losses, "test")
+    params = list(rq.parameters())
+    for _ in range(2):  # the compiling call and a cached one
+        ref, got = rq.losses(ch.tokens, ch.pad, ch.valid), fast(ch.tokens, ch.pad, ch.valid)
+        torch.testing.assert_close(got[0], ref[0])
+        assert torch.equal(got[2], ref[2])  # codes
+        for g, g_ref in zip(torch.autograd.grad(got[0], params, allow_unused=True),
+                            torch.autograd.grad(ref[0], params, allow_unused=True)):  # fmt: skip
+            assert (g is None) == (g_ref is None)
+            if g is not None:
+                torch.testing.assert_close(g, g_ref)
+    pr = prior.build(pcfg).train()
+    codes = rq.encode(ch.tokens, ch.pad)
+    obs, mask = ch.tokens[:, 3, cfg.layout.obs], ch.valid & ~ch.pad
+    fast_pr = train.compiled(prior.loss, "test")
+    got, ref = (
+        fast_pr(pr, codes, ch.pad, obs, mask)["nll"],
+        prior.loss(pr, codes, ch.pad, obs, mask)["nll"],
+    )
+    torch.testing.assert_close(got, ref)
+    for g, g_ref in zip(torch.autograd.grad(got, list(pr.parameters())),
+                        torch.autograd.grad(ref, list(pr.parameters()))):  # fmt: skip
+        torch.testing.assert_close(g, g_ref)
+
+
+def test_a_failed_compile_warns_and_trains_eagerly(monkeypatch, capsys):
+    def broken(fn, **kw):
+        def fail(*a, **k):
+            raise RuntimeError("no C++ compiler found\nmore detail")
+
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken)
+    f = train.compiled(lambda x: x * 2, "the test's loss")
+    x = torch.ones(3, requires_grad=True)
+    assert torch.equal(f(x), x * 2) and torch.equal(f(x), x * 2)
+    out = capsys.readouterr().out
+    assert out.count("warning: torch.compile of the test's loss failed") == 1
+    assert "no C++ compiler found" in out and "more detail" not in out
