@@ -150,11 +150,11 @@ class TrainConfig:
     bf16: bool = True
     """Train both stages under bf16 autocast (matmuls and attention in bf16; fp32 weights,
     optimizer, losses and code assignment); validation, stage 2's codes and planning stay
-    fp32. ~1.5x per step on a CPU with bf16 units (AMX / AVX512-BF16; docs/benchmarks.md);
-    --no-bf16 on one without them, where bf16 is emulated and slower."""
+    fp32. Fast on a CPU with bf16 units (AMX / AVX512-BF16) and on GPUs (docs/benchmarks.md);
+    --no-bf16 on a CPU without them, where bf16 is emulated and slower."""
     compile: bool = True
-    """torch.compile the loss of each training step (the same math, fused; ~1.3x on top of
-    bf16; about 20 s of compiling per stage; off under torchrun and in the tiny preset)."""
+    """torch.compile each training step's losses (the same math, fused; seconds of
+    compiling per stage; off under torchrun and in the tiny preset; docs/benchmarks.md)."""
     log_every: int = 50
     val_every: int = 500
     ckpt_every: int = 500
