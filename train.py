@@ -423,7 +423,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     val_tokens, val_pad, val_valid = to(val_chunk)
     val_codes = rq.encode(val_tokens, val_pad)
     # each chunk's codes are encoded the first time a batch draws it, then looked up
-    table = CodeTable(len(sampler), cfg.rqvae.codebook_size)
+    table = CodeTable(len(sampler), cfg.rqvae)
 
     pr_loss = compiled(prior.loss, "the prior's loss") if fast else prior.loss
 
@@ -457,9 +457,10 @@ class CodeTable:
     preset's 6000 x 256 draws from Hopper's 1M chunks encode 0.78M, not 1.5M). Int16 on the
     CPU (int32 for K > 2^15): 16 MB for Hopper's 1M chunks at D = 1."""
 
-    def __init__(self, n: int, codebook_size: int):
-        self.dtype = torch.int16 if codebook_size <= 2**15 else torch.int32
-        self.n, self.table, self.have = n, None, torch.zeros(n, dtype=torch.bool)
+    def __init__(self, n: int, cfg: rqvae.RQVAEConfig):
+        dtype = torch.int16 if cfg.codebook_size <= 2**15 else torch.int32
+        self.table = torch.zeros((n, cfg.seq_len, cfg.depth), dtype=dtype)
+        self.have = torch.zeros(n, dtype=torch.bool)
 
     @torch.no_grad()
     def codes(self, rq: rqvae.RQVAE, idx, tokens, pad) -> torch.Tensor:
@@ -469,10 +470,7 @@ class CodeTable:
         new = ~self.have[idx]
         if bool(new.any()):
             fresh = new.to(tokens.device)
-            got = rq.encode(tokens[fresh], pad[fresh]).to("cpu", self.dtype)
-            if self.table is None:
-                self.table = torch.zeros((self.n, *got.shape[1:]), dtype=self.dtype)
-            self.table[idx[new]] = got
+            self.table[idx[new]] = rq.encode(tokens[fresh], pad[fresh]).to("cpu", self.table.dtype)
             self.have[idx[new]] = True
         return self.table[idx].to(tokens.device).long()
 

@@ -133,7 +133,7 @@ def test_stage2_code_table_is_per_batch_encoding(sampler):
     cfg, _ = tiny(2)
     torch.manual_seed(0)
     rq = rqvae.RQVAE(cfg, sampler.normalizer.mean, sampler.normalizer.std).eval()
-    table = train.CodeTable(len(sampler), cfg.codebook_size)
+    table = train.CodeTable(len(sampler), cfg)
     rng, calls = np.random.default_rng(3), []
     real_encode = rq.encode
     rq.encode = lambda t, p: calls.append(len(t)) or real_encode(t, p)
