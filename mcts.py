@@ -10,7 +10,8 @@ stacks sampled from the prior and decoded; the successor node is ``(mean_n o_nex
 ctx[1:] + [k])`` (for a model that reads the context's rewards, their G^(L) slide with it:
 the real ones, then the decoded G^(L) of the path's stacks). The tree is built level by
 level, every stage of a level one batched model call over all nodes of all R roots, then
-searched with P-UCT for a fixed number of iterations, vectorized over the R trees, in numpy.
+searched with P-UCT for a fixed number of iterations: plain loops over each tree's flat
+arrays, compiled by numba (``search_tree``; no model calls).
 
 This file imports no model: the planner talks to the RQ-VAE + prior through
 ``PlannerModel`` (the real adapter is ``prior.LatentModel``; the tests use a fake).
@@ -25,6 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
+import numba
 import numpy as np
 import torch
 
@@ -104,13 +106,17 @@ class PlannerModel(Protocol):
         """Argmax stack per depth ``(P, D)``."""
 
     def current_return(self, node, stacks):
-        """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``."""
+        """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and an
+        opaque state of those candidates for ``decode_next`` (the real model: the decoder's
+        keys / values after them, so the outcomes never decode a candidate again)."""
 
     def sample_outcomes(self, node, stacks, n: int, u, temperature, top):
         """n next-step stacks per candidate ``(P, S, n, D)``; u ``(P, S, n, D)``."""
 
-    def decode_next(self, node, stacks, outcomes):
-        """Decoded G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token."""
+    def decode_next(self, node, current, outcomes):
+        """Decoded G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token
+        after each candidate (``current``: its state from ``current_return``) for outcome
+        stacks ``(P, S, n, D)``."""
 
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``."""
@@ -183,11 +189,11 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     ``(P, S, N, D)``: G^(L) from the decoder's current-step head, N outcome stacks from the
     prior, decoded. -> score ``mean_n(G^(L) + gamma^L G(next))`` ``(P, S)``, G^(L) ``(P, S)``,
     G(next) ``(P, S, N)``, next observations ``(P, S, N, obs_dim)``."""
-    GL = model.current_return(node, stacks)
+    GL, current = model.current_return(node, stacks)
     outcomes = model.sample_outcomes(
         node, stacks, u.shape[2], u, cfg.sample_temperature, cfg.sample_top
     )
-    G_next, obs_next = model.decode_next(node, stacks, outcomes)
+    G_next, obs_next = model.decode_next(node, current, outcomes)
     if cfg.value == "gl-only":
         return GL, GL, G_next, obs_next
     # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
@@ -383,79 +389,84 @@ def sibling_softmax(logit, valid, widths, n_slots, temperature):
     return out
 
 
-def puct_scores(q, n_parent, n_child, prior, c1: float, c2: float):
-    """Sec. 3.3 P-UCT: ``Q + (c1 + log((N(s) + c2 + 1) / c2)) * sqrt(N(s)) / (1 + N(s,a)) * pi``.
-
-    q, n_child, prior ``(R, S)``; n_parent ``(R,)``."""
-    n_parent = np.asarray(n_parent, np.float64)[:, None]
-    explore = (c1 + np.log((n_parent + c2 + 1) / c2)) * np.sqrt(n_parent) / (1 + n_child)
+@numba.njit(cache=True)
+def puct_score(q: float, n_parent: float, n_child: float, prior: float, c1: float, c2: float):
+    """Sec. 3.3 P-UCT: ``Q + (c1 + log((N(s) + c2 + 1) / c2)) * sqrt(N(s)) / (1 + N(s,a)) * pi``."""
+    explore = (c1 + math.log((n_parent + c2 + 1.0) / c2)) * math.sqrt(n_parent) / (1.0 + n_child)
     return q + explore * prior
 
 
+@numba.njit(cache=True)
 def minmax(q, valid):
-    """Per-tree min-max normalization of Q over the valid edges: ``(q - min) / (max - min)``;
-    0 everywhere if all values are equal."""
-    lo = np.where(valid, q, np.inf).min(1, keepdims=True)
-    hi = np.where(valid, q, -np.inf).max(1, keepdims=True)
+    """Min-max normalization of one tree's Q ``(Nn,)`` over its valid edges: ``(q - min) /
+    (max - min)``; 0 everywhere if all values are equal."""
+    lo, hi = np.inf, -np.inf
+    for i in range(q.shape[0]):
+        if valid[i]:
+            lo, hi = min(lo, q[i]), max(hi, q[i])
     span = hi - lo
-    return np.where(span > 1e-12, (q - lo) / np.where(span > 1e-12, span, 1.0), 0.0)
+    if not span > 1e-12:
+        return np.zeros_like(q)
+    return (q - lo) / span
 
 
+@numba.njit(cache=True)
 def backup(Q, N, GL, score, path, discount: float):
-    """Back one iteration's values up its paths, in place, with incremental averages.
+    """Back one iteration's value up one tree's path, in place, with incremental averages.
 
-    path ``(R, H)`` node indices root-down, -1 past the leaf. The leaf edge's value is its
-    score; an edge above it gets ``G^(L) + discount * (value of the edge below)``.
-    -> the value backed up through each path position ``(R, H)`` (0 where -1).
+    Q / N / GL / score ``(Nn,)``; path ``(h,)`` the visited node indices root-down, the last
+    one the leaf. The leaf edge's value is its score; an edge above it gets ``G^(L) +
+    discount * (value of the edge below)``. -> the value backed up through each edge ``(h,)``.
     """
-    R, H = path.shape
-    rows = np.arange(R)
-    values = np.zeros((R, H))
-    value = np.zeros(R)
-    below = np.zeros(R, dtype=bool)  # is there a visited edge under this one
-    for h in range(H - 1, -1, -1):
-        on = path[:, h] >= 0
-        r, idx = rows[on], path[on, h]
-        value[on] = np.where(below[on], GL[r, idx] + discount * value[on], score[r, idx])
-        N[r, idx] += 1
-        Q[r, idx] += (value[on] - Q[r, idx]) / N[r, idx]
-        values[on, h] = value[on]
-        below |= on
+    values = np.zeros(path.shape[0])
+    for h in range(path.shape[0] - 1, -1, -1):
+        i = path[h]
+        values[h] = score[i] if h == path.shape[0] - 1 else GL[i] + discount * values[h + 1]
+        N[i] += 1
+        Q[i] += (values[h] - Q[i]) / N[i]
     return values
 
 
-def search(tree: Tree, cfg: PlannerConfig, iterations: int | None = None) -> Tree:
-    """P-UCT over the cached tree, all R trees in lockstep (numpy, no model calls)."""
-    iterations = cfg.iterations if iterations is None else iterations
-    R = tree.Q.shape[0]
-    rows = np.arange(R)
-    H = tree.num_levels
-    discount = cfg.gamma**cfg.macro_len
+@numba.njit(cache=True)
+def search_tree(Q, N, valid, prior, GL, score, first_child, n_slots, iterations, c1, c2, discount):
+    """P-UCT on one cached tree (its rows of the ``Tree`` arrays, updated in place): from the
+    root, step to the valid child of the highest score until a node has no valid children,
+    then back the leaf's value up."""
+    H = n_slots.shape[0] - 1
+    path = np.empty(H, np.int64)
     for _ in range(iterations):
         # NOTE(deviation): the paper does not say how Q enters P-UCT; c1 = 1.25, c2 = 19652
         # assume values in [0, 1], so Q is min-max normalized per tree (MuZero practice).
-        qn = minmax(tree.Q, tree.valid)
-        node = np.zeros(R, dtype=np.int64)
-        alive = np.ones(R, dtype=bool)
-        path = np.full((R, H), -1, dtype=np.int64)
-        for h in range(H):  # every tree is at the same level: the tree has H full levels
-            kids = tree.children(node)  # (R, S)
-            ok = tree.valid[rows[:, None], kids]
-            alive &= ok.any(1)  # a node without kept children is a leaf
-            if not alive.any():
+        qn = minmax(Q, valid)
+        node, depth = 0, 0
+        while depth < H:
+            kids = range(first_child[node], first_child[node] + n_slots[depth + 1])
+            n_parent = 0.0
+            for k in kids:
+                n_parent += N[k]
+            best, best_u = -1, -np.inf
+            for k in kids:  # the first of equal scores, as argmax
+                if valid[k]:
+                    u = puct_score(qn[k], n_parent, N[k], prior[k], c1, c2)
+                    if best < 0 or u > best_u:
+                        best, best_u = k, u
+            if best < 0:  # a node without kept children is a leaf
                 break
-            n = tree.N[rows[:, None], kids]
-            u = puct_scores(
-                qn[rows[:, None], kids],
-                n.sum(1),
-                n,
-                tree.prior[rows[:, None], kids],
-                cfg.c1,
-                cfg.c2,
-            )
-            node = kids[rows, np.where(ok, u, -np.inf).argmax(1)]
-            path[:, h] = np.where(alive, node, -1)
-        backup(tree.Q, tree.N, tree.GL, tree.score, path, discount)
+            path[depth] = node = best
+            depth += 1
+        if depth > 0:
+            backup(Q, N, GL, score, path[:depth], discount)
+
+
+def search(tree: Tree, cfg: PlannerConfig, iterations: int | None = None) -> Tree:
+    """P-UCT over the cached tree, tree by tree (compiled loops, no model calls)."""
+    iterations = cfg.iterations if iterations is None else iterations
+    n_slots = np.asarray(tree.n_slots, np.int64)
+    discount = cfg.gamma**cfg.macro_len
+    for r in range(tree.Q.shape[0]):
+        search_tree(tree.Q[r], tree.N[r], tree.valid[r], tree.prior[r], tree.GL[r],
+                    tree.score[r], tree.first_child, n_slots, iterations, cfg.c1, cfg.c2,
+                    discount)  # fmt: skip
     return tree
 
 

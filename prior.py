@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rqvae import CausalTransformer, expand_cache, load_config
+from rqvae import CausalTransformer, load_config
 
 
 @dataclass
@@ -289,13 +289,11 @@ class Prior(nn.Module):
         h, cache = self.trunk_states(ctx, pad, obs, seen=seen)
         return h[:, -1], cache
 
-    def select_cache(self, cache, index: torch.Tensor):
-        """The rows ``index`` ``(N',)`` of a ``context_state`` cache (repeats allowed)."""
-        return expand_cache(cache, index)
-
     def next_state(self, cache, cur, obs):
-        """h ``(N, w)`` predicting the next stack (position c+1) given the current stack
-        ``cur`` ``(N, D)``, from a context cache whose rows match ``cur``."""
+        """h ``(N', w)`` predicting the next stack (position c+1) given the current stack
+        ``cur`` ``(N', D)`` and observation ``obs`` ``(N', obs_dim)``, from the cache of a
+        ``context_state`` of N rows: ``N' = N * g`` rows, row i continuing context ``i // g``
+        (the g candidates of a node share its cache, never copied)."""
         c = self.cfg.context_len
         pad = torch.zeros(cur.shape[0], 1, dtype=torch.bool, device=cur.device)
         h, _ = self.trunk_states(cur.unsqueeze(1), pad, obs, cache, start=c, first=False)
@@ -347,7 +345,7 @@ class Prior(nn.Module):
 # The seam to swap the prior: train.py, config.load_run, the tests and the benches build,
 # train, load and wrap it only through these four functions. Another prior class swaps in
 # here (and in PRIOR_PRESETS) if it offers what ``Prior`` offers them: ``forward(codes, pad,
-# obs)`` -> logits ``(B, T, D, K)``, ``context_state``, ``select_cache``, ``next_state``,
+# obs)`` -> logits ``(B, T, D, K)``, ``context_state``, ``next_state``,
 # ``sample_from``, ``checkpoint`` (README "Changing the method").
 
 
@@ -410,53 +408,56 @@ class LatentModel:
         u = torch.zeros(h.shape[0], 1, self.prior.cfg.depth, device=h.device)  # unused at T 0
         return self.prior.sample_from(h, 1, 1, 0.0, 1, u)[0][:, 0]
 
-    def _decode(self, node, stacks):
-        """Decode stacks ``(P, S, s, D)`` placed after each node's context -> fields of the
-        s new positions ``(P, S, s, ...)``."""
+    def _decode(self, node, stacks, past=None, start=None):
+        """Decode stacks ``(P, S, s, D)`` placed after each node's context (or after ``past``,
+        a cache whose rows the S rows of a node share in groups, from position ``start``)
+        -> fields of the s new positions ``(P, S, s, ...)``, and the extended cache."""
         P, S, s, D = stacks.shape
-        idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
+        obs = node["obs"].repeat_interleave(S, 0)
         pad = torch.zeros(P * S, s, dtype=torch.bool, device=stacks.device)
-        x, _ = self.rq.decode(
+        x, cache = self.rq.decode(
             stacks.reshape(P * S, s, D),
             pad,
-            node["obs"][idx],
-            expand_cache(node["dcache"], idx),
-            start=self.c,
+            obs,
+            node["dcache"] if past is None else past,
+            start=self.c if start is None else start,
         )
-        return self.rq.fields(x.reshape(P, S, s, -1))
+        return self.rq.fields(x.reshape(P, S, s, -1)), cache
 
     @torch.no_grad()
     def decode_current(self, node, stacks) -> dict:
         """The current token decoded for candidate stacks ``(P, S, D)``: ``GL`` and ``G``
         ``(P, S)``, ``actions`` ``(P, S, L, act_dim)`` clipped to [-1, 1], ``obs``."""
-        f = self._decode(node, stacks.unsqueeze(2))
+        f, _ = self._decode(node, stacks.unsqueeze(2))
         out = {k: v[:, :, 0] for k, v in f.items()}
         out["actions"] = out["actions"].clamp(-1.0, 1.0)
         return out
 
     @torch.no_grad()
     def current_return(self, node, stacks):
-        """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``."""
-        return self.decode_current(node, stacks)["GL"]
+        """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and what
+        ``decode_next`` continues from: the decoder's cache after the candidates."""
+        f, cache = self._decode(node, stacks.unsqueeze(2))
+        return f["GL"][:, :, 0], cache
 
     @torch.no_grad()
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
         """Outcome stacks ``(P, S, n, D)`` for candidates ``(P, S, D)``; u ``(P, S, n, D)``."""
         P, S, D = stacks.shape
-        idx = torch.arange(P, device=stacks.device).repeat_interleave(S)
         h = self.prior.next_state(
-            self.prior.select_cache(node["pcache"], idx), stacks.reshape(P * S, D), node["obs"][idx]
+            node["pcache"], stacks.reshape(P * S, D), node["obs"].repeat_interleave(S, 0)
         )
         out, _ = self.prior.sample_from(h, n, 1, temperature, top, u.reshape(P * S, n, D))
         return out.reshape(P, S, n, D)
 
     @torch.no_grad()
-    def decode_next(self, node, stacks, outcomes):
-        """G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token."""
+    def decode_next(self, node, current, outcomes):
+        """G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token, from the
+        cache ``current`` of ``current_return`` (rows: the P * S candidates, whose n outcomes
+        share their keys/values)."""
         P, S, n, D = outcomes.shape
-        pairs = torch.stack([stacks.unsqueeze(2).expand(-1, -1, n, -1), outcomes], 3)
-        f = self._decode(node, pairs.reshape(P, S * n, 2, D))
-        return f["G"][..., 1].reshape(P, S, n), f["obs"][..., 1, :].reshape(P, S, n, -1)
+        f, _ = self._decode(node, outcomes.reshape(P, S * n, 1, D), current, self.c + 1)
+        return f["G"][..., 0].reshape(P, S, n), f["obs"][..., 0, :].reshape(P, S, n, -1)
 
     @torch.no_grad()
     def macro_action(self, node, stack):

@@ -261,9 +261,11 @@ def attention(q, k, v, mask=None, dropout_p: float = 0.0) -> torch.Tensor:
 
 
 class Block(nn.Module):
-    """A nanoGPT Transformer block. With ``past`` (the keys/values of a prefix, from an
-    earlier call) the new positions attend causally to prefix + themselves: the planner
-    runs the shared context of a node once and only the new positions of each candidate."""
+    """A nanoGPT Transformer block. With ``past`` (the cache of a prefix from earlier calls:
+    a list of key/value segments, ``prefix_attention``) the new positions attend causally to
+    prefix + themselves: the planner runs the shared context of a node once and only the new
+    positions of each candidate. Returns the block's output and the cache extended by this
+    call's keys/values as one more segment."""
 
     def __init__(self, width: int, n_head: int, dropout: float):
         super().__init__()
@@ -280,24 +282,49 @@ class Block(nn.Module):
         B, T, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).split(C, -1)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
-        if past is not None:
-            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
-        P = k.shape[2] - T  # prefix length
-        mask = None
-        if P > 0:  # query i sits at absolute position P + i
-            mask = (
-                torch.arange(P + T, device=x.device)
-                <= P + torch.arange(T, device=x.device)[:, None]
-            )
-        y = attention(q, k, v, mask, self.dropout if self.training else 0.0)  # (B, nh, T, hs)
+        if past is None:
+            y = attention(q, k, v, None, self.dropout if self.training else 0.0)
+        else:
+            y = prefix_attention(q, k, v, past)  # (B, nh, T, hs)
         x = x + self.drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
         x = x + self.drop(self.mlp(self.ln2(x)))
-        return x, (k, v)
+        return x, [*(past or []), (k, v)]
+
+
+def prefix_attention(q, k, v, prefix) -> torch.Tensor:
+    """T new positions attending causally to themselves and to all of a cached prefix.
+
+    q / k / v ``(B, nh, T, hs)`` the new positions; ``prefix`` the cache of the positions
+    before them, a list of segments ``(k_s, v_s)`` ``(B_s, nh, T_s, hs)`` in position order,
+    where ``B_s`` divides B and row b reads row ``b // (B / B_s)`` of the segment: the
+    candidates of one tree node are consecutive rows, so they share the node's context by
+    broadcasting instead of each holding a copy of its keys and values. -> ``(B, nh, T, hs)``.
+    """
+    B, nh, T, hs = q.shape
+    q = q * hs**-0.5
+    groups = []
+    for pk, _ in prefix:
+        if B % pk.shape[0]:
+            raise ValueError(f"a cache of {pk.shape[0]} rows cannot serve {B} rows")
+        groups.append(B // pk.shape[0])
+    own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
+    scores = [
+        torch.einsum("bgnth,bnsh->bgnts", q.reshape(-1, g, nh, T, hs), pk).reshape(B, nh, T, -1)
+        for g, (pk, _) in zip(groups, prefix)
+    ] + [(q @ k.transpose(-2, -1)).masked_fill(~own, float("-inf"))]
+    att = torch.cat(scores, -1).softmax(-1).split([s.shape[-1] for s in scores], -1)
+    y = att[-1] @ v
+    for a, g, (_, pv) in zip(att, groups, prefix):
+        y = y + torch.einsum("bgnts,bnsh->bgnth", a.reshape(-1, g, nh, T, a.shape[-1]), pv).reshape(
+            B, nh, T, hs
+        )
+    return y
 
 
 class CausalTransformer(nn.Module):
     """Blocks + final LayerNorm. ``forward(x, past) -> (h, present)``; ``present`` is the
-    per-layer keys/values of everything seen, to pass as ``past`` for later positions."""
+    per-layer cache (key/value segments) of everything seen, to pass as ``past`` for later
+    positions, whose rows may be groups of the cache's rows (``prefix_attention``)."""
 
     def __init__(self, width: int, n_layer: int, n_head: int, dropout: float):
         super().__init__()
@@ -310,11 +337,6 @@ class CausalTransformer(nn.Module):
             x, kv = block(x, None if past is None else past[i])
             present.append(kv)
         return self.ln_f(x), present
-
-
-def expand_cache(past, index: torch.Tensor):
-    """Select / repeat the rows of a key-value cache: ``index`` ``(N',)`` into its N rows."""
-    return [(k[index], v[index]) for k, v in past]
 
 
 class RQVAE(nn.Module):
@@ -457,7 +479,8 @@ class RQVAE(nn.Module):
     @torch.no_grad()
     def decode(self, codes, pad, obs, past=None, start: int = 0):
         """Code stacks ``(N, T', D)`` at positions ``start ..``, pad ``(N, T')``, current
-        observation in env units ``(N, obs_dim)``, optional cache of the positions before
+        observation in env units ``(N, obs_dim)``, optional cache of the positions before (of
+        N rows, or of fewer rows that consecutive groups of the N share: ``prefix_attention``)
         -> tokens in env units ``(N, T', F)``, cache (see ``decode_z``)."""
         o = self.cfg.layout.obs
         obs_n = (obs - self.norm_mean[o]) / self.norm_std[o]

@@ -35,12 +35,12 @@ class Fake:
         return torch.zeros(node["obs"].shape[0], 1, dtype=torch.long)
 
     def current_return(self, node, stacks):
-        return self._v(stacks[..., 0])
+        return self._v(stacks[..., 0]), stacks
 
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
         return (u * self.K).long()
 
-    def decode_next(self, node, stacks, outcomes):
+    def decode_next(self, node, stacks, outcomes):  # stacks: current_return's state
         G = self.next_scale * self._v(outcomes[..., 0])
         obs = node["obs"][:, None, None] + stacks.float().unsqueeze(2)  # remembers the path
         return G, obs.expand(*outcomes.shape[:3], -1)
@@ -142,63 +142,51 @@ def test_keep_count_rounding():
     assert mcts.keep_count(64, 0.1) == 7
 
 
-def test_visits_sum_and_q_is_the_mean_of_backed_up_values(monkeypatch):
+def test_visits_sum_and_q_is_the_mean_of_backed_up_values():
     model = Fake(np.random.default_rng(1).normal(size=101), next_scale=0.5)
     obs, ctx, pad = roots(2)
     c = cfg(iterations=60)
     tree = mcts.build_tree(model, obs, ctx, pad, c, gens([3, 4]))
     init_q = tree.Q.copy()
-    record = []
-    original = mcts.backup
-
-    def spy(Q, N, GL, score, path, discount):
-        values = original(Q, N, GL, score, path, discount)
-        record.append((path.copy(), values.copy()))
-        return values
-
-    monkeypatch.setattr(mcts, "backup", spy)
     mcts.search(tree, c)
-    root_kids = tree.level == 1
-    assert (tree.N[:, root_kids].sum(1) == 60).all()
-    sums = np.zeros_like(tree.Q)
-    for path, values in record:
-        for h in range(path.shape[1]):
-            on = path[:, h] >= 0
-            np.add.at(sums, (np.flatnonzero(on), path[on, h]), values[on, h])
+    d = c.gamma**c.macro_len
+    assert (tree.N[:, tree.level == 1].sum(1) == 60).all()
     seen = tree.N > 0
-    np.testing.assert_allclose(tree.Q[seen], sums[seen] / tree.N[seen])
     np.testing.assert_array_equal(tree.Q[~seen], init_q[~seen])  # untouched: Q = score
-    # a parent's visits equal the sum of its children's
-    for node in np.flatnonzero(tree.level[:] == 1):
-        kids = tree.first_child[node] + np.arange(tree.n_slots[2])
+    leaf = tree.level == tree.num_levels
+    np.testing.assert_allclose(tree.Q[:, leaf][seen[:, leaf]], tree.score[:, leaf][seen[:, leaf]])
+    for node in np.flatnonzero((tree.level >= 1) & ~leaf):
+        kids = tree.first_child[node] + np.arange(tree.n_slots[tree.level[node] + 1])
+        # a parent's visits are its children's, and every value through it was G^(L) + d *
+        # the value through the child it went on to: N Q = N G^(L) + d sum_children N Q
         np.testing.assert_array_equal(tree.N[:, node], tree.N[:, kids].sum(1))
+        below = (tree.N[:, kids] * tree.Q[:, kids]).sum(1)
+        np.testing.assert_allclose(
+            tree.N[:, node] * tree.Q[:, node], tree.N[:, node] * tree.GL[:, node] + d * below,
+            rtol=1e-9, atol=1e-9,
+        )  # fmt: skip
 
 
 def test_backup_values_by_hand():
-    Q = np.array([[0.0, 5.0, 5.0, 5.0]])
-    N = np.zeros((1, 4), dtype=np.int64)
-    GL = np.array([[0.0, 1.0, 2.0, 0.0]])
-    score = np.array([[0.0, 10.0, 20.0, 30.0]])
-    values = mcts.backup(Q, N, GL, score, np.array([[1, 2]]), discount=0.5)
-    np.testing.assert_allclose(values, [[1 + 0.5 * 20, 20]])
-    np.testing.assert_allclose(Q[0], [0, 11, 20, 5])
-    mcts.backup(Q, N, GL, score, np.array([[1, -1]]), discount=0.5)  # 1 is now a leaf
-    np.testing.assert_allclose(Q[0, 1], (11 + 10) / 2)
-    assert N[0].tolist() == [0, 2, 1, 0]
+    Q = np.array([0.0, 5.0, 5.0, 5.0])
+    N = np.zeros(4, dtype=np.int64)
+    GL = np.array([0.0, 1.0, 2.0, 0.0])
+    score = np.array([0.0, 10.0, 20.0, 30.0])
+    values = mcts.backup(Q, N, GL, score, np.array([1, 2]), discount=0.5)
+    np.testing.assert_allclose(values, [1 + 0.5 * 20, 20])
+    np.testing.assert_allclose(Q, [0, 11, 20, 5])
+    mcts.backup(Q, N, GL, score, np.array([1]), discount=0.5)  # 1 is now a leaf
+    np.testing.assert_allclose(Q[1], (11 + 10) / 2)
+    assert N.tolist() == [0, 2, 1, 0]
 
 
 def test_puct_scores_by_hand_and_no_nan():
-    q = np.array([[0.2, 0.9]])
-    n = np.array([[3, 1]])
-    p = np.array([[0.7, 0.3]])
-    Ns = 4
+    q, n, p, Ns = 0.2, 3, 0.7, 4
     c1, c2 = 1.25, 19652.0
     expect = q + (c1 + np.log((Ns + c2 + 1) / c2)) * np.sqrt(Ns) / (1 + n) * p
-    np.testing.assert_allclose(mcts.puct_scores(q, [Ns], n, p, c1, c2), expect)
-    assert np.isfinite(
-        mcts.puct_scores(np.zeros((1, 1)), [0], np.zeros((1, 1)), np.ones((1, 1)), c1, c2)
-    ).all()
-    qn = mcts.minmax(np.full((2, 5), 3.0), np.ones((2, 5), bool))
+    np.testing.assert_allclose(mcts.puct_score(q, Ns, n, p, c1, c2), expect)
+    assert np.isfinite(mcts.puct_score(0.0, 0.0, 0.0, 1.0, c1, c2))
+    qn = mcts.minmax(np.full(5, 3.0), np.ones(5, bool))
     assert np.isfinite(qn).all() and (qn == 0).all()
     # a tree whose nodes each keep one child searches without NaN
     model = Fake([1.0, 1.0])
@@ -281,10 +269,10 @@ def test_real_models_plan_without_shape_errors():
     assert greedy.stack.shape == (R, 2)
 
 
-def test_minmax_spans_each_tree():
-    q = np.array([[1.0, 1.5, 2.0], [5.0, 7.0, 9.0]])
-    ok = np.ones_like(q, bool)
-    np.testing.assert_allclose(mcts.minmax(q, ok), [[0.0, 0.5, 1.0], [0.0, 0.5, 1.0]])
+def test_minmax_spans_the_valid_edges():
+    q = np.array([1.0, 1.5, 2.0, 100.0])
+    ok = np.array([True, True, True, False])
+    np.testing.assert_allclose(mcts.minmax(q, ok)[:3], [0.0, 0.5, 1.0])
 
 
 def test_value_blind_shuffles_scores_among_a_nodes_own_candidates():

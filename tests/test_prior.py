@@ -280,8 +280,8 @@ def test_latent_model_cached_queries_match_full_passes(reads):
     node = model.node(obs, ctx, pad, seen)
     stacks = torch.randint(8, (P, S, 2))
     outcomes = torch.randint(8, (P, S, n, 2))
-    GL = model.current_return(node, stacks)
-    G, o = model.decode_next(node, stacks, outcomes)
+    GL, current = model.current_return(node, stacks)
+    G, o = model.decode_next(node, current, outcomes)
     acts = model.macro_action(node, stacks[:, 0])
     nopad = torch.zeros(P, 2, dtype=torch.bool)
     for s in range(S):

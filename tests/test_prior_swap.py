@@ -32,7 +32,9 @@ class MLPPrior(prior.Prior):
         e = torch.where(pad.unsqueeze(-1), self.pad, self.code_emb(codes).sum(-2))
         if first:
             e = torch.cat([self.start.expand(B, 1, -1), e], 1)
-        so_far = e if past is None else torch.cat([past, e], 1)  # the "cache": embeddings
+        if past is not None:  # the "cache": embeddings; B / len(past) candidates per context
+            past = past.repeat_interleave(B // past.shape[0], 0)
+        so_far = e if past is None else torch.cat([past, e], 1)
         window = torch.cat([self.pad.expand(B, c, -1), so_far], 1)  # left pads before the start
         obs_n = (obs - self.obs_mean) / self.obs_std
         n_new = e.shape[1]
@@ -44,9 +46,6 @@ class MLPPrior(prior.Prior):
             1,
         )  # (B, n_new, w): position t reads the c embeddings before it
         return h, so_far
-
-    def select_cache(self, cache, index):
-        return cache[index]
 
 
 def test_an_mlp_prior_trains_and_plans_through_the_same_entry_points(

@@ -164,3 +164,22 @@ def test_planner_api_and_checkpoint_round_trip(sampler):
     torch.testing.assert_close(back.decode(codes, ch.pad, obs_env)[0], x)
     with pytest.raises(ValueError, match="another config.*depth"):
         rqvae.RQVAE.from_checkpoint(ckpt, expect=tiny_cfg(depth=3))
+
+
+def test_prefix_attention_shares_a_cache_among_groups_of_rows():
+    """The planner's candidates read their node's cache by broadcasting: the same numbers as
+    copying the cache to every row and attending with the usual causal mask."""
+    torch.manual_seed(0)
+    B, nh, T, hs = 12, 2, 2, 8
+    q, k, v = (torch.randn(B, nh, T, hs) for _ in range(3))
+    prefix = [(torch.randn(3, nh, 4, hs), torch.randn(3, nh, 4, hs)),  # 4 rows per cache row
+              (torch.randn(6, nh, 1, hs), torch.randn(6, nh, 1, hs))]  # fmt: skip
+    copied = [(pk.repeat_interleave(B // len(pk), 0), pv.repeat_interleave(B // len(pv), 0))
+              for pk, pv in prefix]  # fmt: skip
+    K = torch.cat([c[0] for c in copied] + [k], 2)
+    V = torch.cat([c[1] for c in copied] + [v], 2)
+    mask = torch.arange(5 + T) <= 5 + torch.arange(T)[:, None]  # prefix + causal
+    ref = torch.nn.functional.scaled_dot_product_attention(q, K, V, mask)
+    torch.testing.assert_close(rqvae.prefix_attention(q, k, v, prefix), ref)
+    with pytest.raises(ValueError, match="cannot serve"):
+        rqvae.prefix_attention(q, k, v, [(torch.randn(5, nh, 4, hs),) * 2])
