@@ -67,6 +67,11 @@ class PlannerConfig:
     """Decode the executed macro-action from the first ``act_depth`` codes of the chosen
     stack (0 = all D). The finer residual codes of expert data mostly carry the behaviour's
     exploration noise (docs/results.md), which a coarser decode leaves out."""
+    act_mean: int = 0
+    """Execute the mean of the macro-actions decoded from this many completions, drawn from
+    the prior, of the chosen stack's first ``act_depth`` codes (1 when ``act_depth`` is 0);
+    0 = decode the chosen stack itself. What the finer codes add of the data's exploration
+    noise averages out; what the prior predicts of them stays."""
     root_greedy: bool = False
     """Put the prior's greedy stack (what H = 0 plays) among the root's candidates, in place
     of the first sample, so that the search always weighs it (it is kept if it scores)."""
@@ -105,6 +110,10 @@ class PlannerModel(Protocol):
     def greedy(self, node):
         """Argmax stack per depth ``(P, D)``."""
 
+    def complete(self, node, prefix, n: int, u, temperature, top):
+        """n completions ``(P, n, D)`` of prefixes ``(P, d)`` drawn from the prior with
+        uniforms ``u`` ``(P, n, D)`` (``act_mean``)."""
+
     def current_return(self, node, stacks):
         """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and an
         opaque state of those candidates for ``decode_next`` (the real model: the decoder's
@@ -119,7 +128,8 @@ class PlannerModel(Protocol):
         stacks ``(P, S, n, D)``."""
 
     def macro_action(self, node, stack):
-        """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``."""
+        """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, d)``, d <= D (``(P, S,
+        L, act_dim)`` of ``(P, S, d)``)."""
 
 
 # --------------------------------------------------------------------------- the cached tree
@@ -223,6 +233,7 @@ def expand_level(
     shuffle_generators=None,
     greedy_first: bool = False,
     seen=None,
+    node=None,
 ):
     """Propose, score and keep children for every node of one level of all R trees.
 
@@ -238,7 +249,8 @@ def expand_level(
     P, S, No = R * W, n_coarse * n_complete, cfg.n_outcomes
     dev = obs.device
     seen = None if seen is None else seen.reshape(P, c, -1)
-    node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c), seen)
+    if node is None:  # (the root level's is the caller's: plan decodes its action from it)
+        node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c), seen)
     xi, rho = cfg.sample_temperature, cfg.sample_top
     # 1. S candidate stacks per node (Alg. step 1: M x J at the root, B below)
     u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
@@ -307,13 +319,14 @@ def expand_level(
 
 @torch.no_grad()
 def build_tree(
-    model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, seen=None
+    model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, seen=None, root=None
 ) -> Tree:
     """App. A "Pre-constructing the Latent Search Space" for R roots at once.
 
     obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``, seen ``(R, c, 1 +
     obs_dim)`` the context's [G^(L), o] (``PlannerModel.node``) or None; ``generators`` one
-    ``torch.Generator`` per root. Level 1 proposes M x J stacks per root, levels 2..H
+    ``torch.Generator`` per root; ``root``: ``model.node`` of the roots, when the caller has
+    it. Level 1 proposes M x J stacks per root, levels 2..H
     propose B per node; every candidate is scored over N outcomes and the top kappa kept.
     """
     if cfg.value not in VALUE_MODES:
@@ -331,7 +344,8 @@ def build_tree(
     for h in range(1, cfg.tree_depth + 1):
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
         greedy = h == 1 and cfg.root_greedy
-        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, sn)
+        at = root if h == 1 else None
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, sn, at)
         levels.append(lv)
         o, cx, pd, sn = lv["obs"], lv["ctx"], lv["pad"], lv["seen"]
         ok = torch.from_numpy(lv["valid"])
@@ -483,6 +497,19 @@ class Plan:
     tree: Tree | None = None
 
 
+def executed(model: PlannerModel, node, stack, cfg: PlannerConfig, generators) -> torch.Tensor:
+    """The macro-action ``(R, L, act_dim)`` played for the chosen stacks ``(R, D)``: decoded
+    from the whole stack, or (``act_depth`` / ``act_mean``) from its first codes."""
+    # NOTE(deviation): act_depth and act_mean (off by default) are not in the paper
+    d = cfg.act_depth or (1 if cfg.act_mean else None)
+    if not cfg.act_mean:
+        return model.macro_action(node, stack[:, :d])
+    u = uniforms(generators, (cfg.act_mean, stack.shape[1])).to(stack.device)
+    stacks = model.complete(node, stack[:, :d], cfg.act_mean, u, cfg.sample_temperature,
+                            cfg.sample_top)  # fmt: skip
+    return model.macro_action(node, stacks).mean(1)
+
+
 def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, seen=None) -> Plan:
     """Build the tree, search it, pick the root child with the most visits (ties: higher Q).
 
@@ -490,13 +517,13 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, see
     """
     if len(generators) != obs.shape[0]:
         raise ValueError(f"need one generator per root: {len(generators)} for {obs.shape[0]}")
-    # NOTE(deviation): act_depth > 0 (off by default) executes a prefix of the stack
-    act = lambda node, stack: model.macro_action(node, stack[:, : cfg.act_depth or None])
+    act = lambda node, stack: executed(model, node, stack, cfg, generators)
     if cfg.tree_depth == 0:
         node = model.node(obs, ctx, pad, seen)
         stack = model.greedy(node)
         return Plan(stack, act(node, stack), None, None, None)
-    tree = search(build_tree(model, obs, ctx, pad, cfg, generators, seen), cfg)
+    root = model.node(obs, ctx, pad, seen)
+    tree = search(build_tree(model, obs, ctx, pad, cfg, generators, seen, root), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
     ok = tree.valid[rows, kids]
@@ -505,5 +532,5 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, see
     # most visits, ties broken by the higher Q
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
-    actions = act(model.node(obs, ctx, pad, seen), stack)
+    actions = act(root, stack)
     return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)

@@ -308,16 +308,24 @@ class Prior(nn.Module):
         untempered log-probabilities ``(N, n)`` of the whole stack, ``n = n_coarse *
         n_complete``.
         """
-        D = self.cfg.depth
-        temps, tops = per_depth(temperature, D), per_depth(top, D)
-        N, n = h.shape[0], n_coarse * n_complete
+        temps, tops = per_depth(temperature, self.cfg.depth), per_depth(top, self.cfg.depth)
         logits = self.head_logits(h, None, 0)
         k1 = top_k_temp_cat(logits, temps[0], tops[0], u=u[:, ::n_complete, 0])  # (N, M)
         k1 = k1.repeat_interleave(n_complete, 1)  # (N, n)
         logp = F.log_softmax(logits, -1).gather(-1, k1)
+        return self.complete_from(h, k1.unsqueeze(-1), temperature, top, u, logp)
+
+    def complete_from(self, h, prefix, temperature, top, u, logp=None):
+        """The rest of ``SampleStack``: prefixes ``(N, n, d)`` (the first d codes of n stacks
+        per row) drawn on to depth D from trunk states h ``(N, w)`` with uniforms ``u`` ``(N,
+        n, D)`` (depth l reads ``u[..., l]``). -> stacks ``(N, n, D)``, untempered
+        log-probabilities ``(N, n)`` of the drawn depths (plus ``logp``, the prefix's)."""
+        D, (N, n, d) = self.cfg.depth, prefix.shape
+        temps, tops = per_depth(temperature, D), per_depth(top, D)
+        logp = torch.zeros(N, n, device=h.device) if logp is None else logp
         h = h.unsqueeze(1).expand(N, n, -1)
-        codes, partial = [k1], self.code_emb(k1)
-        for l in range(1, D):
+        codes, partial = list(prefix.unbind(-1)), self.code_emb(prefix).sum(-2)
+        for l in range(d, D):
             logits = self.head_logits(h, partial, l)
             k = top_k_temp_cat(logits, temps[l], tops[l], u=u[..., l : l + 1]).squeeze(-1)
             logp = logp + F.log_softmax(logits, -1).gather(-1, k.unsqueeze(-1)).squeeze(-1)
@@ -402,6 +410,12 @@ class LatentModel:
         return self.prior.sample_from(node["h"], n_coarse, n_complete, temperature, top, u)
 
     @torch.no_grad()
+    def complete(self, node, prefix, n, u, temperature, top):
+        """n completions ``(P, n, D)`` of prefixes ``(P, d)`` from the prior; u ``(P, n, D)``."""
+        pre = prefix.unsqueeze(1).expand(-1, n, -1)
+        return self.prior.complete_from(node["h"], pre, temperature, top, u)[0]
+
+    @torch.no_grad()
     def greedy(self, node):
         """The argmax code at each depth (the H = 0 ablation): -> ``(P, D)``."""
         h = node["h"]
@@ -461,7 +475,10 @@ class LatentModel:
 
     @torch.no_grad()
     def macro_action(self, node, stack):
-        """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, D)``, clipped to [-1, 1]."""
+        """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, d)`` (``(P, S, L,
+        act_dim)`` of ``(P, S, d)``), clipped to [-1, 1]."""
+        if stack.dim() == 3:
+            return self.decode_current(node, stack)["actions"]
         return self.decode_current(node, stack[:, None])["actions"][:, 0]
 
 

@@ -6,7 +6,7 @@ Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
 C in {1, 3, 6, 12} and tree depth H in {1, 2, 3} for 16 and 32 root candidates, and decisions
 per second with R = 1 and R = 20 roots planned in one batched call, with the split between
-tree construction (model calls) and search (numpy). Writes latency.json and latency.png.
+tree construction (model calls) and search (compiled loops). Writes latency.json and latency.png.
 """
 
 import json
@@ -41,25 +41,23 @@ def models(context_len: int):
 
 
 def time_decision(model, cfg, R, c, repeats):
-    """-> (seconds per decision call, seconds in build_tree, seconds in search)."""
+    """-> (seconds per ``mcts.plan`` call, of which building the tree, and searching it)."""
     obs = torch.randn(R, 11)
     ctx = torch.randint(512, (R, c, 1))
     pad = torch.zeros(R, c, dtype=torch.bool)
     gens = [torch.Generator().manual_seed(i) for i in range(R)]
-    mcts.plan(model, obs, ctx, pad, cfg, gens)  # warm-up
-    build = search = 0.0
-    t0 = time.perf_counter()
+    mcts.plan(model, obs, ctx, pad, cfg, gens)  # warm-up (and numba's compile, once)
+    total = build = search = 0.0
     for _ in range(repeats):
+        t0 = time.perf_counter()
+        mcts.plan(model, obs, ctx, pad, cfg, gens)
         t1 = time.perf_counter()
         tree = mcts.build_tree(model, obs, ctx, pad, cfg, gens)
         t2 = time.perf_counter()
         mcts.search(tree, cfg)
         t3 = time.perf_counter()
-        model.macro_action(model.node(obs, ctx, pad), torch.zeros(R, 1, dtype=torch.long))
-        build += t2 - t1
-        search += t3 - t2
-    total = (time.perf_counter() - t0) / repeats
-    return total, build / repeats, search / repeats
+        total, build, search = total + t1 - t0, build + t2 - t1, search + t3 - t2
+    return total / repeats, build / repeats, search / repeats
 
 
 @dataclass

@@ -327,3 +327,27 @@ def test_act_depth_executes_the_decoded_prefix_of_the_chosen_stack():
         want = model.macro_action(model.node(obs, ctx, pad), full.stack[:, :1])
         torch.testing.assert_close(coarse.actions, want)
         assert not torch.allclose(coarse.actions, full.actions)
+
+
+def test_act_mean_executes_the_mean_over_prior_completions_of_the_first_code():
+    torch.manual_seed(0)
+    model = tiny_latent_model(obs_dim=5, act_dim=2, macro_len=3, context_len=4, depth=3)
+    obs, ctx = torch.randn(2, 5), torch.randint(model.rq.cfg.codebook_size, (2, 4, 3))
+    pad = torch.zeros(2, 4, dtype=torch.bool)
+    node = model.node(obs, ctx, pad)
+    for depth in (0, 2):
+        full = mcts.plan(model, obs, ctx, pad, cfg(tree_depth=depth), gens([0, 1]))
+        mean = mcts.plan(model, obs, ctx, pad, cfg(tree_depth=depth, act_mean=8), gens([0, 1]))
+        assert torch.equal(mean.stack, full.stack)  # the same choice, another decode
+        assert not torch.allclose(mean.actions, full.actions)
+    # H = 0 draws nothing before: the completions are those of the roots' first uniforms
+    greedy = mcts.plan(model, obs, ctx, pad, cfg(tree_depth=0), gens([0, 1])).stack
+    u = mcts.uniforms(gens([0, 1]), (8, 3))
+    done = model.complete(node, greedy[:, :1], 8, u, (1.0,), (0.25,))
+    assert (done[..., 0] == greedy[:, :1]).all() and len(done[0, :, 1:].unique()) > 1
+    mean = mcts.plan(model, obs, ctx, pad, cfg(tree_depth=0, act_mean=8), gens([0, 1]))
+    torch.testing.assert_close(mean.actions, model.macro_action(node, done).mean(1))
+    # completions at temperature 0 are the greedy stack's: their mean is its decode
+    cold = cfg(tree_depth=0, act_mean=4, sample_temperature=(0.0,))
+    out = mcts.plan(model, obs, ctx, pad, cold, gens([0, 1]))
+    torch.testing.assert_close(out.actions, model.macro_action(node, greedy))
