@@ -317,7 +317,7 @@ def expand_level(
     )
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def build_tree(
     model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, seen=None, root=None
 ) -> Tree:

@@ -386,7 +386,9 @@ class LatentModel:
     later query of that node's candidates and outcomes runs only the new positions against
     those cached keys/values. The decoder is causal, so a candidate's G^(L) and macro-action
     come from (context, candidate) alone and the next token's G and observation from
-    (context, candidate, outcome). Shapes: P nodes, S candidates, n outcomes.
+    (context, candidate, outcome). Every query runs in ``torch.inference_mode`` (no autograd
+    bookkeeping at all, about a tenth of a decision): its tensors are for planning only.
+    Shapes: P nodes, S candidates, n outcomes.
     """
 
     def __init__(self, rqvae_model, prior_model: Prior):
@@ -394,7 +396,7 @@ class LatentModel:
         self.rq, self.prior = rqvae_model.eval(), prior_model.eval()
         self.c = prior_model.cfg.context_len
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def node(self, obs, ctx, pad, seen=None) -> dict:
         """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, seen ``(P, c, 1 +
         obs_dim)`` the context's [G^(L), o] in env units where known (None: the decoder's
@@ -405,17 +407,17 @@ class LatentModel:
         h, pcache = self.prior.context_state(obs, ctx, pad, seen)
         return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def sample(self, node, n_coarse, n_complete, u, temperature, top):
         return self.prior.sample_from(node["h"], n_coarse, n_complete, temperature, top, u)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def complete(self, node, prefix, n, u, temperature, top):
         """n completions ``(P, n, D)`` of prefixes ``(P, d)`` from the prior; u ``(P, n, D)``."""
         pre = prefix.unsqueeze(1).expand(-1, n, -1)
         return self.prior.complete_from(node["h"], pre, temperature, top, u)[0]
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def greedy(self, node):
         """The argmax code at each depth (the H = 0 ablation): -> ``(P, D)``."""
         h = node["h"]
@@ -438,7 +440,7 @@ class LatentModel:
         )
         return self.rq.fields(x.reshape(P, S, s, -1)), cache
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def decode_current(self, node, stacks) -> dict:
         """The current token decoded for candidate stacks ``(P, S, D)``: ``GL`` and ``G``
         ``(P, S)``, ``actions`` ``(P, S, L, act_dim)`` clipped to [-1, 1], ``obs``."""
@@ -447,14 +449,14 @@ class LatentModel:
         out["actions"] = out["actions"].clamp(-1.0, 1.0)
         return out
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def current_return(self, node, stacks):
         """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and what
         ``decode_next`` continues from: the decoder's cache after the candidates."""
         f, cache = self._decode(node, stacks.unsqueeze(2))
         return f["GL"][:, :, 0], cache
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
         """Outcome stacks ``(P, S, n, D)`` for candidates ``(P, S, D)``; u ``(P, S, n, D)``."""
         P, S, D = stacks.shape
@@ -464,7 +466,7 @@ class LatentModel:
         out, _ = self.prior.sample_from(h, n, 1, temperature, top, u.reshape(P * S, n, D))
         return out.reshape(P, S, n, D)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def decode_next(self, node, current, outcomes):
         """G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token, from the
         cache ``current`` of ``current_return`` (rows: the P * S candidates, whose n outcomes
@@ -473,7 +475,7 @@ class LatentModel:
         f, _ = self._decode(node, outcomes.reshape(P, S * n, 1, D), current, self.c + 1)
         return f["G"][..., 0].reshape(P, S, n), f["obs"][..., 0, :].reshape(P, S, n, -1)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, d)`` (``(P, S, L,
         act_dim)`` of ``(P, S, d)``), clipped to [-1, 1]."""
