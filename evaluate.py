@@ -257,10 +257,9 @@ def memoryless_clone(run_dir, steps: int = 0) -> tuple[collect.ClonedPolicy, str
     seed, ``steps`` (0 = ``BC_STEPS``) or ``collect.py`` changed."""
     run, steps = Path(run_dir), steps or BC_STEPS
     cfg = config.load_config(run)
-    sha = lambda b: hashlib.sha256(b).hexdigest()
     want = {"dataset": cfg.dataset, "data_size": cfg.data_size, "pomdp": cfg.pomdp,
             "seed": cfg.seed, "val_frac": cfg.val_frac, "steps": steps,
-            "code": sha(Path(collect.__file__).read_bytes())}  # fmt: skip
+            "code": sha256(Path(collect.__file__).read_bytes())}  # fmt: skip
     f = run / "bc.pt"
     ck = torch.load(f, weights_only=True) if f.is_file() else {}
     if ck.get("key") != want:
@@ -272,7 +271,7 @@ def memoryless_clone(run_dir, steps: int = 0) -> tuple[collect.ClonedPolicy, str
         data.atomic_save(ck, f)
     pi = collect.ClonedPolicy(*ck["sizes"])
     pi.load_state_dict(ck["model"])
-    return pi.eval(), sha(f.read_bytes())
+    return pi.eval(), sha256(f.read_bytes())
 
 
 def evaluate_clone(run: config.Run, slots, seeds, settings: EvalSettings, key, prov) -> dict:
@@ -528,14 +527,20 @@ AGENT_MODULES = ("envs", "data", "rqvae", "prior", "mcts", "evaluate", "config")
 """The modules whose source decides what the agent does in an episode."""
 
 
+def sha256(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()
+
+
+CODE = {m: sha256(Path(__file__).with_name(f"{m}.py").read_bytes()) for m in AGENT_MODULES}
+"""The source of the agent's modules as this process imported them (hashed at import, so an
+edit during a long evaluation is not credited with numbers the old code computed)."""
+
+
 def provenance(run_dir) -> dict:
     """What an evaluation's numbers depend on besides its episodes and planner settings: the
     SHA-256 of the run's checkpoints and of the source of every module in ``AGENT_MODULES``."""
-    sha = lambda b: hashlib.sha256(b).hexdigest()
-    return {
-        "checkpoints": {f: sha((Path(run_dir) / f).read_bytes()) for f in ("rqvae.pt", "prior.pt")},
-        "code": {m: sha(Path(__file__).with_name(f"{m}.py").read_bytes()) for m in AGENT_MODULES},
-    }
+    ckpts = {f: sha256((Path(run_dir) / f).read_bytes()) for f in ("rqvae.pt", "prior.pt")}
+    return {"checkpoints": ckpts, "code": dict(CODE)}
 
 
 def provenance_change(old: dict | None, new: dict) -> str:
