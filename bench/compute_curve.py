@@ -77,6 +77,8 @@ def changes(cfg: config.TrainConfig) -> str:
         new = dataclasses.asdict(getattr(cfg, section))
         old = dataclasses.asdict(getattr(base, section))
         diff += [f"{section}.{k} {v}" for k, v in new.items() if old.get(k) != v]
+    if not cfg.bf16 and base.bf16:  # the precision is a model field too (runs before it: fp32)
+        diff.append("fp32")
     return ", ".join(diff) or f"{cfg.preset} preset"
 
 
@@ -121,10 +123,11 @@ def markdown(points: list[dict]) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     f = lambda m: f"{m[0]:.1f} ± {m[1]:.1f}"
+    mins = lambda m: f"{m:.0f}" if m > 0.05 else "copied"  # a stage 1 taken from another run
     for p in sorted(points, key=lambda p: p["total_minutes"]):
         lines.append(
-            f"| {p['changes']} | {p['seed']} | {p['minutes']['rqvae']:.0f} | "
-            f"{p['minutes']['prior']:.0f} | {f(p['I-TAP'])} | {f(p['H = 0'])} | "
+            f"| {p['changes']} | {p['seed']} | {mins(p['minutes']['rqvae'])} | "
+            f"{mins(p['minutes']['prior'])} | {f(p['I-TAP'])} | {f(p['H = 0'])} | "
             f"{f(p['I-TAP - H = 0'])} |"
         )
     return "\n".join(lines) + "\n"
