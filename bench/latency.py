@@ -6,9 +6,11 @@ Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
 C in {1, 3, 6, 12} and tree depth H in {1, 2, 3} for 16 and 32 root candidates, and decisions
 per second with R = 1 and R = 20 roots planned in one batched call, with the split between
-tree construction (model calls) and search (compiled loops). Writes latency.json and latency.png.
+tree construction (model calls) and search (compiled loops), and at C = 6, M = 16, H = 3 the
+time in each ``PlannerModel`` call (``breakdown_ms``). Writes latency.json and latency.png.
 """
 
+import collections
 import json
 import sys
 import time
@@ -60,6 +62,40 @@ def time_decision(model, cfg, R, c, repeats):
     return total / repeats, build / repeats, search / repeats
 
 
+class Timed:
+    """A ``mcts.PlannerModel`` that adds up the seconds of each call of the one it wraps."""
+
+    def __init__(self, model):
+        self.model, self.seconds = model, collections.Counter()
+
+    def __getattr__(self, name):
+        call = getattr(self.model, name)
+
+        def timed(*args, **kw):
+            t = time.perf_counter()
+            out = call(*args, **kw)
+            self.seconds[name] += time.perf_counter() - t
+            return out
+
+        return timed
+
+
+def breakdown(model, cfg, c, repeats) -> dict:
+    """ms per decision in each ``PlannerModel`` call (all levels), the rest in ``other``."""
+    timed = Timed(model)
+    obs, ctx = torch.randn(1, 11), torch.randint(512, (1, c, 1))
+    pad = torch.zeros(1, c, dtype=torch.bool)
+    decide = lambda: mcts.plan(timed, obs, ctx, pad, cfg, [torch.Generator().manual_seed(0)])
+    decide()  # warm-up
+    timed.seconds.clear()
+    t = time.perf_counter()
+    for _ in range(repeats):
+        decide()
+    out = {k: v / repeats * 1000 for k, v in sorted(timed.seconds.items())}
+    out["other"] = (time.perf_counter() - t) / repeats * 1000 - sum(out.values())
+    return out
+
+
 @dataclass
 class LatencyConfig:
     repeats: int = 5
@@ -100,8 +136,12 @@ def main(args: LatencyConfig):
             f"R={R:2d}: {t * 1000:.1f} ms per call, {R / t:.1f} decisions/s "
             f"(tree {b * 1000:.1f} ms, search {s * 1000:.1f} ms)"
         )
+    parts = breakdown(model, cfg, 6, args.repeats)
+    print("C=6, M=16, H=3, R=1, ms per decision by call: "
+          + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip
     result = {
         "threads": torch.get_num_threads(),
+        "breakdown_ms": parts,
         "preset": "cpu",
         "rows": rows,
         "throughput": throughput,

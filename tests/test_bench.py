@@ -14,6 +14,7 @@ import collect
 import config
 import data
 import envs
+import mcts
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -232,3 +233,12 @@ def test_context_probe_measures_what_the_context_adds(tiny_run):
     res = cp.main(cp.ProbeConfig(str(tiny_run), chunks=32, gl_shift=2.0, threads=1))
     gl_std = float(run.norm.std[run.cfg.rqvae.layout.GL])
     assert f"context G^(L) + {2.0 / gl_std:.3g} std (2 env units)" in res["sensitivity"]
+
+
+def test_latency_breakdown_times_every_planner_call():
+    lat = bench("latency")
+    cfg = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["tiny"])
+    parts = lat.breakdown(lat.models(2), cfg, 2, repeats=1)
+    calls = {"node", "sample", "current_return", "sample_outcomes", "decode_next"}
+    assert calls | {"macro_action", "other"} == set(parts)
+    assert all(parts[k] > 0 for k in calls)
