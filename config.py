@@ -189,6 +189,10 @@ TRAIN_PRESETS = {
 
 ADROIT_DEPTH = {"expert": 3, "cloned": 2, "human": 2}
 """Residual depth D per Adroit dataset (Sec. 4: D = 2 for cloned, D = 3 for expert data)."""
+ADROIT_CPU_WIDTH = 256
+"""Transformer width of both stages on Adroit in the ``cpu`` preset: the paper's Adroit width.
+On pen expert it adds 14.6 +- 5.6 to I-TAP over width 128 (two seeds x 50 paired episodes;
+docs/adroit.md); on Hopper width 256 gained nothing (docs/results.md), so MuJoCo keeps 128."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
@@ -223,6 +227,9 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
         cfg.rqvae = dataclasses.replace(cfg.rqvae, depth=ADROIT_DEPTH.get(dataset, 3))
         cfg.eval = dataclasses.replace(cfg.eval, episodes=ADROIT_EPISODES)
+    if adroit and preset == "cpu":
+        cfg.rqvae = dataclasses.replace(cfg.rqvae, width=ADROIT_CPU_WIDTH)
+        cfg.prior = dataclasses.replace(cfg.prior, width=ADROIT_CPU_WIDTH)
     return sync(cfg)
 
 

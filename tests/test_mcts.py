@@ -180,7 +180,7 @@ def test_backup_values_by_hand():
     assert N.tolist() == [0, 2, 1, 0]
 
 
-def test_puct_scores_by_hand_and_no_nan():
+def test_puct_score_by_hand_and_no_nan():
     q, n, p, Ns = 0.2, 3, 0.7, 4
     c1, c2 = 1.25, 19652.0
     expect = q + (c1 + np.log((Ns + c2 + 1) / c2)) * np.sqrt(Ns) / (1 + n) * p
