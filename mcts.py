@@ -517,12 +517,10 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, see
     """
     if len(generators) != obs.shape[0]:
         raise ValueError(f"need one generator per root: {len(generators)} for {obs.shape[0]}")
-    act = lambda node, stack: executed(model, node, stack, cfg, generators)
+    root = model.node(obs, ctx, pad, seen)  # the tree's first level and the action's decode
     if cfg.tree_depth == 0:
-        node = model.node(obs, ctx, pad, seen)
-        stack = model.greedy(node)
-        return Plan(stack, act(node, stack), None, None, None)
-    root = model.node(obs, ctx, pad, seen)
+        stack = model.greedy(root)
+        return Plan(stack, executed(model, root, stack, cfg, generators), None, None, None)
     tree = search(build_tree(model, obs, ctx, pad, cfg, generators, seen, root), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
@@ -532,5 +530,5 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, see
     # most visits, ties broken by the higher Q
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
-    actions = act(root, stack)
+    actions = executed(model, root, stack, cfg, generators)
     return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)

@@ -42,12 +42,16 @@ def models(context_len: int):
     return prior.planner_model(rqvae.RQVAE(rq_cfg), prior.build(pr_cfg))
 
 
+def roots(R: int, c: int):
+    """R random decision nodes of context length c -> obs, ctx, pad, one generator each."""
+    obs, ctx = torch.randn(R, 11), torch.randint(512, (R, c, 1))
+    pad = torch.zeros(R, c, dtype=torch.bool)
+    return obs, ctx, pad, [torch.Generator().manual_seed(i) for i in range(R)]
+
+
 def time_decision(model, cfg, R, c, repeats):
     """-> (seconds per ``mcts.plan`` call, of which building the tree, and searching it)."""
-    obs = torch.randn(R, 11)
-    ctx = torch.randint(512, (R, c, 1))
-    pad = torch.zeros(R, c, dtype=torch.bool)
-    gens = [torch.Generator().manual_seed(i) for i in range(R)]
+    obs, ctx, pad, gens = roots(R, c)
     mcts.plan(model, obs, ctx, pad, cfg, gens)  # warm-up (and numba's compile, once)
     total = build = search = 0.0
     for _ in range(repeats):
@@ -83,9 +87,8 @@ class Timed:
 def breakdown(model, cfg, c, repeats) -> dict:
     """ms per decision in each ``PlannerModel`` call (all levels), the rest in ``other``."""
     timed = Timed(model)
-    obs, ctx = torch.randn(1, 11), torch.randint(512, (1, c, 1))
-    pad = torch.zeros(1, c, dtype=torch.bool)
-    decide = lambda: mcts.plan(timed, obs, ctx, pad, cfg, [torch.Generator().manual_seed(0)])
+    obs, ctx, pad, gens = roots(1, c)
+    decide = lambda: mcts.plan(timed, obs, ctx, pad, cfg, gens)
     decide()  # warm-up
     timed.seconds.clear()
     t = time.perf_counter()
