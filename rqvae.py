@@ -286,8 +286,9 @@ class Block(nn.Module):
             y = attention(q, k, v, None, self.dropout if self.training else 0.0)
         else:
             y = prefix_attention(q, k, v, past)  # (B, nh, T, hs)
-        x = x + self.drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
-        x = x + self.drop(self.mlp(self.ln2(x)))
+        drop = self.drop if self.training and self.dropout else (lambda t: t)  # eval: no op
+        x = x + drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
+        x = x + drop(self.mlp(self.ln2(x)))
         return x, [*(past or []), (k, v)]
 
 
