@@ -82,6 +82,7 @@ DERIVED = {
     "prior.context-len": "--context-len",
     "prior.codebook-size": "--rqvae.codebook-size",
     "prior.depth": "--rqvae.depth",
+    "prior.action-size": "--macro-len and the dataset",
     "planner.macro-len": "--macro-len",
     "planner.gamma": "--gamma",
 }
@@ -267,6 +268,7 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
         context_len=cfg.context_len,
         codebook_size=cfg.rqvae.codebook_size,
         depth=cfg.rqvae.depth,
+        action_size=cfg.macro_len * act_dim if cfg.prior.action_loss > 0 else 0,
     )
     cfg.planner = dataclasses.replace(cfg.planner, macro_len=cfg.macro_len, gamma=cfg.gamma)
     if cfg.planner.n_completions > 1 and cfg.rqvae.depth == 1:

@@ -56,6 +56,13 @@ class PriorConfig:
     context_obs: bool = False
     """Also read each context token's real first observation beside its codes (DESIGN.md
     "The context's rewards"; off: the paper's prior, which sees only the current one)."""
+    action_loss: float = 0.0
+    """Weight of an auxiliary loss: a linear read-out of the current position's trunk state
+    regresses the data's macro-action there (normalized units), so the state must carry what
+    a clone of the actions needs from the history (DESIGN.md "Options"; 0: the paper's
+    L_prior only)."""
+    action_size: int = 0
+    """L x act_dim, the read-out's size (set from the data when ``action_loss`` > 0)."""
 
     @property
     def seq_len(self) -> int:
@@ -215,6 +222,11 @@ class Prior(nn.Module):
             n_in = int(cfg.context_returns) + cfg.obs_dim * int(cfg.context_obs)
             self.seen_emb = nn.Sequential(nn.Linear(n_in, w), nn.GELU(), nn.Linear(w, w))
             self.register_buffer("gl_stats", torch.tensor(gl_stats, dtype=torch.float32))
+        if cfg.action_loss > 0:
+            if cfg.action_size <= 0:
+                raise ValueError("action_loss needs action_size = L x act_dim (config.sync)")
+            # NOTE(deviation): an auxiliary regression, not in the paper's L_prior (off)
+            self.act_head = nn.Linear(w, cfg.action_size)
 
     def seen_features(self, seen, pad, start: int):
         """What the trunk adds for what the agent saw of the context tokens at positions
@@ -287,8 +299,16 @@ class Prior(nn.Module):
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
         (``seen`` ``(B, T, 1 + obs_dim)``: the tokens' [G^(L), o], env units, for a prior
         that reads it)."""
+        return self.logits(self.states(codes, pad, obs, seen), codes)
+
+    def states(self, codes, pad, obs, seen=None) -> torch.Tensor:
+        """Teacher-forced trunk states ``(B, T, w)``: ``h[:, t]`` predicts the stack at t."""
         seen = None if seen is None else seen[:, :-1]
-        h, _ = self.trunk_states(codes[:, :-1], pad[:, :-1], obs, seen=seen)  # (B, T, w)
+        return self.trunk_states(codes[:, :-1], pad[:, :-1], obs, seen=seen)[0]
+
+    def logits(self, h, codes) -> torch.Tensor:
+        """Depth-head logits ``(B, T, D, K)`` from states h ``(B, T, w)``, the shallower depths
+        teacher-forced from codes ``(B, T, D)``."""
         W_h, W_d, W_p = self.head_parts()
         pre = F.linear(h, W_h).unsqueeze(2) + F.linear(self.depth_emb, W_d, self.head[0].bias)
         if self.cfg.depth > 1:  # (B, T, D, 2w); depth 1's partial sum is zero
@@ -384,12 +404,30 @@ def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
     return Prior.from_checkpoint(ckpt, expect)
 
 
-def loss(model, codes, pad, obs, mask, seen=None) -> dict:
+def action_mse(pred, target, mask) -> torch.Tensor:
+    """Mean squared error per action feature over the real rows: pred / target ``(B, A)``,
+    mask ``(B,)``."""
+    err = (pred.float() - target).pow(2).mean(-1) * mask
+    return err.sum() / mask.sum().clamp(min=1)
+
+
+def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
     """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
     ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, seen ``(B, T, 1 +
     obs_dim)`` the tokens' [G^(L), o] in env units (read only by a prior with
-    ``context_returns`` / ``context_obs``)."""
-    return prior_nll(model(codes, pad, obs, seen), codes, mask)
+    ``context_returns`` / ``context_obs``); actions ``(B, L * act_dim)`` the current token's
+    macro-action, normalized (read only with ``action_loss``). -> ``prior_nll``'s dict and
+    ``loss``, what to minimize: the NLL, plus ``action_loss`` times ``action_mse``."""
+    h = model.states(codes, pad, obs, seen)
+    out = prior_nll(model.logits(h, codes), codes, mask)
+    out["loss"] = out["nll"]
+    if model.cfg.action_loss > 0:
+        if actions is None:
+            raise ValueError("this prior has an action loss: pass the current actions")
+        c = model.cfg.context_len
+        out["action_mse"] = action_mse(model.act_head(h[:, c]), actions, mask[:, c].float())
+        out["loss"] = out["nll"] + model.cfg.action_loss * out["action_mse"]
+    return out
 
 
 # --------------------------------------------------------------------------- planner adapter

@@ -416,6 +416,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     # stage 2: prior on the frozen RQ-VAE's codes (per batch; in long runs a table of them)
     c, o, seen = cfg.context_len, cfg.rqvae.layout.obs, cfg.rqvae.layout.seen
+    act = cfg.rqvae.layout.act
     gl_stats = prior.return_stats(sampler.table.GL[sampler.table.token_rows()])
     pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
@@ -432,7 +433,8 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         known = None  # [G^(L), o] in env units, for a prior that reads them
         if cfg.prior.reads_seen:
             known = norm.unnormalize(tokens[..., seen], seen.start, seen.stop)
-        return pr_loss(net, codes, pad, obs, valid & ~pad, known)
+        acts = tokens[:, c, act] if cfg.prior.action_loss > 0 else None  # normalized
+        return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)
@@ -440,7 +442,7 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         with torch.autocast(torch.device(device).type, enabled=False):
             codes = table.codes(rq, idx, tokens, pad)  # fp32: the codes the planner will see
         out = prior_batch(tokens, pad, valid, codes, net)
-        return out["nll"], out
+        return out["loss"], out
 
     pr_val = lambda: prior_batch(val_tokens, val_pad, val_valid, val_codes)
     saved_pr = {**saved, "rqvae_file": str(run / "rqvae.pt")}  # the stage-1 file it used

@@ -327,3 +327,37 @@ def test_latent_model_without_what_it_saw_reads_its_own_reconstruction():
     h = lambda seen=None: model.node(obs, ctx, pad, seen)["h"]
     torch.testing.assert_close(h(), h(own))
     assert not torch.allclose(h(), h(own + 3))
+
+
+def test_action_loss_is_a_read_out_of_the_current_state_that_hears_the_context():
+    """``action_loss``: ``loss = nll + w * action_mse`` of a linear read-out of the current
+    position's state; trained on actions that only a context code tells (its parity), the
+    read-out learns them; the paper's prior (off) has no read-out and its loss is the NLL."""
+    plain = prior.build(tiny())
+    assert not hasattr(plain, "act_head")
+    codes, pad = torch.randint(8, (4, 5, 2)), torch.zeros(4, 5, dtype=torch.bool)
+    out = prior.loss(plain, codes, pad, torch.zeros(4, 2), ~pad)
+    assert "action_mse" not in out and out["loss"] is out["nll"]
+    with pytest.raises(ValueError, match="action_size"):
+        prior.build(tiny(action_loss=1.0))
+    torch.manual_seed(0)
+    cfg = tiny(action_loss=2.0, action_size=3)
+    model = prior.build(cfg)
+    c = cfg.context_len
+    codes = torch.randint(8, (512, c + 2, 2))
+    target = (codes[:, 1, 0] % 2).float().mul(2).sub(1).unsqueeze(-1).expand(-1, 3)  # +-1
+    pad, obs = torch.zeros(512, c + 2, dtype=torch.bool), torch.zeros(512, 2)
+    mask = ~pad
+    mask[0, c] = False  # a padded current token counts for nothing
+    out = prior.loss(model, codes, pad, obs, mask, actions=target)
+    h = model.states(codes, pad, obs)
+    want = prior.action_mse(model.act_head(h[:, c]), target, mask[:, c].float())
+    torch.testing.assert_close(out["action_mse"], want)
+    torch.testing.assert_close(out["loss"], out["nll"] + 2.0 * want)
+    opt = torch.optim.Adam(model.parameters(), 3e-3)
+    for _ in range(300):
+        out = prior.loss(model, codes, pad, obs, mask, actions=target)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    assert out["action_mse"].item() < 0.1  # from ~1: the state carries the context's code

@@ -121,6 +121,17 @@ def test_an_averaged_prior_is_what_evaluation_plans_with(tiny_data, tmp_path):
         config.export_run(run, tmp_path / "x", "mean")
 
 
+def test_a_prior_with_the_action_loss_trains_logs_and_plans(tiny_data, tmp_path, capsys):
+    flags = ("--prior.action-loss", "1", "--eval.regimes", "0")
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, *flags)))[0]
+    cfg = config.load_run(run).cfg
+    assert cfg.prior.action_loss == 1.0 and cfg.prior.action_size == cfg.macro_len * 3
+    ck = torch.load(run / "prior.pt", weights_only=True)
+    assert "act_head.weight" in ck["model"]["model"]
+    assert "action_mse" in capsys.readouterr().out  # the validation line reports it
+    assert (run / "eval/results.json").is_file()
+
+
 def test_the_memoryless_clone_column(tiny_data, tmp_path, monkeypatch):
     run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
     settings = config.EvalSettings(regimes=("0", "5"), episodes=2, max_steps=20)
