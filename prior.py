@@ -63,6 +63,10 @@ class PriorConfig:
     L_prior only)."""
     action_size: int = 0
     """L x act_dim, the read-out's size (set from the data when ``action_loss`` > 0)."""
+    depth_weights: tuple[float, ...] = ()
+    """Weight of each depth's NLL in the loss, one number or one per depth (empty: all 1,
+    the paper's L_prior). Less weight on the finer depths, which on expert data mostly code
+    the behaviour's exploration noise (DESIGN.md "Options"); ``nll`` stays the plain sum."""
 
     @property
     def seq_len(self) -> int:
@@ -153,18 +157,22 @@ def top_k_temp_cat(
     return idx.gather(-1, pick)
 
 
-def prior_nll(logits: torch.Tensor, codes: torch.Tensor, mask: torch.Tensor) -> dict:
+def prior_nll(logits: torch.Tensor, codes: torch.Tensor, mask: torch.Tensor, weights=None) -> dict:
     """Teacher-forced ``-sum_l log p(k_{t,l} | ...)`` averaged over the real positions.
 
     logits ``(B, T, D, K)``, codes ``(B, T, D)``, mask ``(B, T)`` -> ``nll`` (nats per
     position, summed over depths; the loss), ``nll_d{l}`` per depth, ``bits_per_code``,
-    and ``per_position`` ``(T,)`` (mean NLL at each chunk position, for analysis).
+    and ``per_position`` ``(T,)`` (mean NLL at each chunk position, for analysis); with
+    ``weights`` (one per depth) also ``weighted``, ``sum_l w_l nll_d{l}``.
     """
     logits = logits.float()  # the loss in fp32, also under bf16 autocast
     nll = F.cross_entropy(logits.flatten(0, -2), codes.flatten(), reduction="none")
     nll = nll.view(codes.shape) * mask.unsqueeze(-1)  # (B, T, D)
     n = mask.sum().clamp(min=1)
     out = {"nll": nll.sum() / n}
+    if weights is not None:
+        w = torch.as_tensor(weights, dtype=nll.dtype, device=nll.device)
+        out["weighted"] = (nll * w).sum() / n
     for l in range(codes.shape[-1]):
         out[f"nll_d{l + 1}"] = nll[..., l].sum().detach() / n
     out["bits_per_code"] = out["nll"].detach() / (codes.shape[-1] * math.log(2))
@@ -417,16 +425,18 @@ def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
     obs_dim)`` the tokens' [G^(L), o] in env units (read only by a prior with
     ``context_returns`` / ``context_obs``); actions ``(B, L * act_dim)`` the current token's
     macro-action, normalized (read only with ``action_loss``). -> ``prior_nll``'s dict and
-    ``loss``, what to minimize: the NLL, plus ``action_loss`` times ``action_mse``."""
+    ``loss``, what to minimize: the NLL (over depths weighted by ``depth_weights``), plus
+    ``action_loss`` times ``action_mse``."""
     h = model.states(codes, pad, obs, seen)
-    out = prior_nll(model.logits(h, codes), codes, mask)
-    out["loss"] = out["nll"]
+    w = per_depth(model.cfg.depth_weights, model.cfg.depth) if model.cfg.depth_weights else None
+    out = prior_nll(model.logits(h, codes), codes, mask, w)
+    out["loss"] = out["nll"] if w is None else out["weighted"]
     if model.cfg.action_loss > 0:
         if actions is None:
             raise ValueError("this prior has an action loss: pass the current actions")
         c = model.cfg.context_len
         out["action_mse"] = action_mse(model.act_head(h[:, c]), actions, mask[:, c].float())
-        out["loss"] = out["nll"] + model.cfg.action_loss * out["action_mse"]
+        out["loss"] = out["loss"] + model.cfg.action_loss * out["action_mse"]
     return out
 
 

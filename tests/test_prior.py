@@ -361,3 +361,19 @@ def test_action_loss_is_a_read_out_of_the_current_state_that_hears_the_context()
         out["loss"].backward()
         opt.step()
     assert out["action_mse"].item() < 0.1  # from ~1: the state carries the context's code
+
+
+def test_depth_weights_weigh_each_depths_nll_in_the_loss():
+    torch.manual_seed(0)
+    codes, pad = torch.randint(8, (6, 5, 2)), torch.zeros(6, 5, dtype=torch.bool)
+    pad[0, :2] = True
+    obs = torch.randn(6, 2)
+    model = prior.build(tiny(depth_weights=(1.0, 0.25)))
+    out = prior.loss(model, codes, pad, obs, ~pad)
+    torch.testing.assert_close(out["loss"], out["nll_d1"] + 0.25 * out["nll_d2"])
+    torch.testing.assert_close(out["nll"], out["nll_d1"] + out["nll_d2"])
+    out["loss"].backward()  # the weighted sum is what trains
+    assert model.head[2].weight.grad.abs().sum() > 0
+    one = prior.build(tiny(depth_weights=(0.5,)))  # one number for every depth
+    out = prior.loss(one, codes, pad, obs, ~pad)
+    torch.testing.assert_close(out["loss"], 0.5 * out["nll"])
