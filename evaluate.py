@@ -330,6 +330,12 @@ def summarize(name: str, regimes, returns) -> dict:
     return out
 
 
+def folder_name(labels) -> str:
+    """One results folder's name for ``--compare`` labels: ``a=1`` -> ``a-1``, and a per-depth
+    tuple ``t=1/0/0`` -> ``t-1_0_0`` (a ``/`` would nest folders)."""
+    return "__".join(labels).replace("=", "-").replace("/", "_")
+
+
 def apply_overrides(cfg: mcts.PlannerConfig, text: str) -> mcts.PlannerConfig:
     """``"tree_depth=0,iterations=50"`` -> a copy of cfg with those fields changed."""
     changes = {}
@@ -413,7 +419,7 @@ def evaluate(
         )
     if len(labels) > 1:
         results["paired"] = paired_differences(name, slots, results, labels)
-    sub = "compare__" + "__".join(labels).replace("=", "-") if compare else ""
+    sub = "compare__" + folder_name(labels) if compare else ""
     write_results(results, Path(out_dir or results_dir(run_dir, settings, sub)))
     return results
 
@@ -688,7 +694,7 @@ def main(cfg: EvalConfig) -> dict:
             both["paired"].update(
                 paired_differences(res["env"], res["slots"], {"settings": pair}, [x, y])
             )
-        sub = "__".join([f"against__{b}", *cfg.compare]).replace("=", "-")
+        sub = folder_name([f"against__{b}", *cfg.compare])
         write_results(both, results_dir(cfg.checkpoint, cfg.eval, sub))
         res = both
     if cfg.video:

@@ -231,6 +231,9 @@ def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
                       compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
     assert (out / "results.json").read_text() == first  # another episode set: its own folder
     assert (out / "seed1/results.json").is_file()
+    # a per-depth setting's "/" does not nest folders
+    name = evaluate.folder_name(["sample_temperature=1/0/0", "bc"])
+    assert name == "sample_temperature-1_0_0__bc"
 
 
 def test_evaluations_are_reused_and_runs_pair(tiny_data, tmp_path, capsys):
