@@ -114,22 +114,6 @@ def return_stats(gl: np.ndarray) -> tuple[float, float]:
     return float(z.mean()), float(max(z.std(), 1e-3))
 
 
-def top_k(x: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``x.topk(k, -1)``: the k largest of each row, best first -> values, indices. A CPU
-    tensor outside autograd goes through numpy (partition, then a sort of the k kept), the
-    same values in the same order about twice as fast as torch's CPU ``topk`` at the
-    planner's sizes (64 x 512, k = 128: 0.23 against 0.49 ms; ties, which float logits do not
-    have, may come in another order)."""
-    if x.device.type != "cpu" or x.requires_grad or x.dtype != torch.float32:
-        return x.topk(k, dim=-1)
-    a = x.detach().numpy()
-    part = np.argpartition(-a, k - 1, axis=-1)[..., :k]
-    v = np.take_along_axis(a, part, -1)
-    order = np.argsort(-v, axis=-1, kind="stable")
-    vals, idx = np.take_along_axis(v, order, -1), np.take_along_axis(part, order, -1)
-    return torch.from_numpy(vals), torch.from_numpy(idx)
-
-
 def top_k_temp_cat(
     logits: torch.Tensor,
     temperature: float,
@@ -149,7 +133,7 @@ def top_k_temp_cat(
     k = min(K, int(top) if top >= 1 else max(1, math.ceil(top * K)))
     if temperature <= 0:
         return logits.argmax(-1, keepdim=True).expand(*logits.shape[:-1], num_samples)
-    vals, idx = top_k(logits, k)  # sorted, best first
+    vals, idx = logits.topk(k, dim=-1)  # sorted, best first
     cdf = F.softmax(vals / temperature, dim=-1).cumsum(-1)
     if u is None:
         u = torch.rand(*logits.shape[:-1], num_samples, generator=generator, device=logits.device)

@@ -149,15 +149,6 @@ def test_context_helps_with_hidden_regimes():
     assert current_nll(6) < current_nll(1) - 0.3
 
 
-def test_top_k_is_torch_topk():
-    torch.manual_seed(0)
-    for shape, k in [((64, 512), 128), ((3, 5, 40), 1), ((7, 33), 33)]:
-        x = torch.randn(*shape)
-        vals, idx = prior.top_k(x, k)
-        want = x.topk(k, -1)
-        assert torch.equal(vals, want.values) and torch.equal(idx, want.indices)
-
-
 def test_top_k_temp_cat():
     g = torch.Generator().manual_seed(0)
     logits = torch.tensor([[2.0, 1.0, 0.5, 0.0, -1.0, -3.0, 0.2, 1.5]])
