@@ -287,11 +287,17 @@ class Prior(nn.Module):
             pre = pre + F.linear(partial, W_p)
         return self.head[2](self.head[1](pre))
 
-    def forward(self, codes, pad, obs, seen=None) -> torch.Tensor:
+    def forward(self, codes, pad, obs, seen=None, read_actions: bool = False):
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
         (``seen`` ``(B, T, 1 + obs_dim)``: the tokens' [G^(L), o], env units, for a prior
-        that reads it)."""
-        return self.logits(self.states(codes, pad, obs, seen), codes)
+        that reads it); with ``read_actions`` also the action read-out of the current
+        position ``(B, action_size)`` (``action_loss``; in the forward, so that a
+        DistributedDataParallel wrapper syncs its gradients)."""
+        h = self.states(codes, pad, obs, seen)
+        logits = self.logits(h, codes)
+        if read_actions:
+            return logits, self.act_head(h[:, self.cfg.context_len])
+        return logits
 
     def states(self, codes, pad, obs, seen=None) -> torch.Tensor:
         """Teacher-forced trunk states ``(B, T, w)``: ``h[:, t]`` predicts the stack at t."""
@@ -411,16 +417,20 @@ def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
     macro-action, normalized (read only with ``action_loss``). -> ``prior_nll``'s dict and
     ``loss``, what to minimize: the NLL (over depths weighted by ``depth_weights``), plus
     ``action_loss`` times ``action_mse``."""
-    h = model.states(codes, pad, obs, seen)
-    w = per_depth(model.cfg.depth_weights, model.cfg.depth) if model.cfg.depth_weights else None
-    out = prior_nll(model.logits(h, codes), codes, mask, w)
+    cfg = getattr(model, "module", model).cfg  # model may be a DistributedDataParallel wrapper
+    read = cfg.action_loss > 0
+    if read and actions is None:
+        raise ValueError("this prior has an action loss: pass the current actions")
+    if read:
+        logits, predicted = model(codes, pad, obs, seen, read_actions=True)
+    else:
+        logits = model(codes, pad, obs, seen)
+    w = per_depth(cfg.depth_weights, cfg.depth) if cfg.depth_weights else None
+    out = prior_nll(logits, codes, mask, w)
     out["loss"] = out["nll"] if w is None else out["weighted"]
-    if model.cfg.action_loss > 0:
-        if actions is None:
-            raise ValueError("this prior has an action loss: pass the current actions")
-        c = model.cfg.context_len
-        out["action_mse"] = action_mse(model.act_head(h[:, c]), actions, mask[:, c].float())
-        out["loss"] = out["loss"] + model.cfg.action_loss * out["action_mse"]
+    if read:
+        out["action_mse"] = action_mse(predicted, actions, mask[:, cfg.context_len].float())
+        out["loss"] = out["loss"] + cfg.action_loss * out["action_mse"]
     return out
 
 

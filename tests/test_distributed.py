@@ -63,6 +63,17 @@ def test_two_ranks_write_one_run_with_identical_parameters_and_codebooks(full_ru
         assert a == b == train.fingerprint_state(ck["model"]["model"])
 
 
+def test_the_priors_action_read_out_is_synced_across_ranks(d4rl_file, tmp_path):
+    """The read-out runs inside the prior's forward, so DDP averages its gradients too: the
+    ranks (which draw different batches) end with the same parameters."""
+    torchrun(*tiny(d4rl_file, tmp_path, "--prior.action-loss", "1"))
+    (run,) = list(tmp_path.iterdir())
+    ck = torch.load(run / "prior.pt", weights_only=True)
+    assert "act_head.weight" in ck["model"]["model"]
+    a, b = ck["fingerprints"]
+    assert a == b == train.fingerprint_state(ck["model"]["model"])
+
+
 def test_a_resumed_two_process_run_continues_bit_identically(d4rl_file, full_run, tmp_path):
     r = torchrun(*tiny(d4rl_file, tmp_path, "--stop-after", "15"))
     (cut,) = list(tmp_path.iterdir())
