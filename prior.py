@@ -16,6 +16,8 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
   where the codes dropped it), ``context_obs`` its first observation (the codes are
   observation-conditioned: without it the prior reads the context's actions and rewards
   only relative to an observation it never sees).
+* Optional loss terms, not in the paper: ``action_loss`` (a linear read-out of the current
+  state regressing the data's macro-action) and ``depth_weights`` (per-depth NLL weights).
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
 ``w`` width, ``n`` samples per row, ``1 + obs_dim`` the features of ``seen``.
@@ -418,19 +420,22 @@ def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
     ``loss``, what to minimize: the NLL (over depths weighted by ``depth_weights``), plus
     ``action_loss`` times ``action_mse``."""
     cfg = getattr(model, "module", model).cfg  # model may be a DistributedDataParallel wrapper
-    read = cfg.action_loss > 0
-    if read and actions is None:
+    if cfg.action_loss <= 0:
+        return nll_loss(model(codes, pad, obs, seen), codes, mask, cfg)
+    if actions is None:
         raise ValueError("this prior has an action loss: pass the current actions")
-    if read:
-        logits, predicted = model(codes, pad, obs, seen, read_actions=True)
-    else:
-        logits = model(codes, pad, obs, seen)
+    logits, predicted = model(codes, pad, obs, seen, read_actions=True)
+    out = nll_loss(logits, codes, mask, cfg)
+    out["action_mse"] = action_mse(predicted, actions, mask[:, cfg.context_len].float())
+    out["loss"] = out["loss"] + cfg.action_loss * out["action_mse"]
+    return out
+
+
+def nll_loss(logits, codes, mask, cfg: PriorConfig) -> dict:
+    """``prior_nll`` and ``loss``: the NLL, its depths weighted by ``cfg.depth_weights``."""
     w = per_depth(cfg.depth_weights, cfg.depth) if cfg.depth_weights else None
     out = prior_nll(logits, codes, mask, w)
     out["loss"] = out["nll"] if w is None else out["weighted"]
-    if read:
-        out["action_mse"] = action_mse(predicted, actions, mask[:, cfg.context_len].float())
-        out["loss"] = out["loss"] + cfg.action_loss * out["action_mse"]
     return out
 
 
