@@ -47,8 +47,9 @@ class EvalConfig:
     planner: config.PlannerFlags = field(default_factory=config.PlannerFlags)
     """Planner settings (defaults: those the run was trained with)."""
     compare: tuple[str, ...] = ()
-    """Planner settings to run side by side on the same episodes, e.g. tree_depth=0; ``bc``
-    is the memoryless reference (a behaviour clone of the run's own data, ``BC``)."""
+    """Planner settings to run side by side on the same episodes, e.g. tree_depth=0 (or the
+    execution, replan_every=1: the first action of each plan only; ``EXECUTION``); ``bc`` is
+    the memoryless reference (a behaviour clone of the run's own data, ``BC``)."""
     against: str = ""
     """Another run (e.g. a --context-len 1 model): evaluated on the same episodes with its own
     planner and the same --compare settings, with the paired difference per setting."""
@@ -336,6 +337,28 @@ def folder_name(labels) -> str:
     return "__".join(labels).replace("=", "-").replace("/", "_")
 
 
+EXECUTION = ("replan_every",)
+"""``--compare`` items that set how a plan is executed, not the planner: ``replan_every=n``
+primitive steps of each decision (``--eval.replan-every``), so that whole macro-actions and
+the first action only compare on the same episodes."""
+
+
+def split_execution(label: str, replan_every: int) -> tuple[str, int]:
+    """A ``--compare`` label -> (its planner part, the replan_every it executes with):
+    ``"tree_depth=0,replan_every=1"`` -> ``("tree_depth=0", 1)``; without an execution item,
+    ``replan_every`` (the evaluation's)."""
+    planner = []
+    for item in filter(None, label.split(",")):
+        key, _, value = item.partition("=")
+        if key.strip().replace("-", "_") in EXECUTION:
+            if not value.strip().isdigit():
+                raise ValueError(f"--compare {item}: replan_every takes a step count, e.g. 1")
+            replan_every = int(value)
+        else:
+            planner.append(item)
+    return ",".join(planner) or "default", replan_every
+
+
 def apply_overrides(cfg: mcts.PlannerConfig, text: str) -> mcts.PlannerConfig:
     """``"tree_depth=0,iterations=50"`` -> a copy of cfg with those fields changed."""
     changes = {}
@@ -390,21 +413,24 @@ def evaluate(
         if label == BC:
             results["settings"][label] = evaluate_clone(run, slots, seeds, settings, key, prov)
             continue
-        pcfg = base if label == "default" else apply_overrides(base, label)
-        done, stale = cached_result(run_dir, key, dataclasses.asdict(pcfg), prov)
+        text, every = split_execution(label, settings.replan_every)
+        pcfg = base if text == "default" else apply_overrides(base, text)
+        own = {**key, "replan_every": every}  # this setting's episodes and execution
+        done, stale = cached_result(run_dir, own, dataclasses.asdict(pcfg), prov)
         if done is not None:
             print(
                 f"[{label}] reusing the identical evaluation in {done.pop('file')} (same "
-                "episodes, planner settings, checkpoints and agent code)"
+                "episodes, execution, planner settings, checkpoints and agent code)"
             )
-            results["settings"][label] = done
+            results["settings"][label] = with_key(done, own, key)
             continue
         if stale:
             print(f"[{label}] {stale}; evaluating again")
         t0 = time.time()
-        ep = run_episodes(run, slots, seeds, pcfg, settings.max_steps, settings.replan_every,
-                          desc=label, masked=settings.masked)  # fmt: skip
+        ep = run_episodes(run, slots, seeds, pcfg, settings.max_steps, every, desc=label,
+                          masked=settings.masked)  # fmt: skip
         res = episode_record(name, slots, ep, dataclasses.asdict(pcfg), prov, time.time() - t0)
+        res = with_key(res, own, key)
         dt = np.array(ep["decision_seconds"])
         res.update(
             seconds_per_decision_call=float(dt[:, 0].mean()) if len(dt) else 0.0,
@@ -467,10 +493,11 @@ def record_videos(
     probe.close()
     rows = {}
     for label in list(compare) or ["default"]:
-        pcfg = base if label == "default" else apply_overrides(base, label)
+        text, replan = split_execution(label, settings.replan_every)
+        pcfg = base if text == "default" else apply_overrides(base, text)
         ep = run_episodes(
             run, [slots[i] for i in first], [seeds[i] for i in first], pcfg,
-            settings.max_steps, settings.replan_every, f"video {label}", every, size,
+            settings.max_steps, replan, f"video {label}", every, size,
         )  # fmt: skip
         score = envs.normalized_score(name, ep["returns"])
         for k, i in enumerate(first):
@@ -524,9 +551,12 @@ def frame_strip(rows, path: Path, title: str, columns: int = 8) -> None:
 
 def results_dir(run_dir, settings: EvalSettings, sub: str = "") -> Path:
     """``<run>/eval[/masked][/sub]``, in ``seed<N>/`` for another episode set (``--eval.seed
-    N``), so that it never overwrites the results of seed 0."""
+    N``) and ``replan<n>/`` for another execution (``--eval.replan-every n``; both:
+    ``seed<N>__replan<n>/``), so that it never overwrites the results of the defaults."""
     out = Path(run_dir) / "eval" / ("masked" if settings.masked else "") / sub
-    return out / f"seed{settings.seed}" if settings.seed else out
+    leaf = [f"seed{settings.seed}"] * bool(settings.seed)
+    leaf += [f"replan{settings.replan_every}"] * bool(settings.replan_every)
+    return out / "__".join(leaf) if leaf else out
 
 
 AGENT_MODULES = ("envs", "data", "rqvae", "prior", "mcts", "evaluate", "config")
@@ -564,19 +594,27 @@ def cached_result(run_dir, key: dict, planner: dict, prov: dict):
     deterministic given its seeds, so a rerun would give the same numbers. -> (its setting's
     result with its ``file``, or None; why a match on episodes and planner was not reused,
     or "")."""
-    want = json.loads(json.dumps(planner))
+    want, want_key = json.loads(json.dumps(planner)), json.loads(json.dumps(key))
     stale = ""
     for f in sorted((Path(run_dir) / "eval").rglob("results.json")):
         old = json.loads(f.read_text())
-        if old.get("episodes_key") != json.loads(json.dumps(key)):
-            continue
         for res in old["settings"].values():
+            # a setting with an execution of its own (--compare replan_every=n) says so
+            if res.get("episodes_key", old.get("episodes_key")) != want_key:
+                continue
             if res.get("planner") == want:
                 why = provenance_change(res.get("provenance"), prov)
                 if not why:
                     return {**res, "file": str(f)}, ""
                 stale = f"{f} is not reused: {why}"
     return None, stale
+
+
+def with_key(res: dict, own: dict, key: dict) -> dict:
+    """A setting's record for a results file of episodes ``key``: it carries its own
+    ``episodes_key`` when its execution differs from the file's (``cached_result``)."""
+    res = {k: v for k, v in res.items() if k != "episodes_key"}
+    return {**res, "episodes_key": own} if own != key else res
 
 
 def paired_differences(name, slots, results, labels) -> dict:

@@ -217,7 +217,7 @@ def test_a_run_folder_with_a_broken_config_is_one_clear_error(tiny_data, tmp_pat
     assert r.returncode != 0 and "no 'planner'" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
+def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path, capsys):
     run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval")))[0]
     with pytest.raises(ValueError, match="unknown planner setting 'depth'"):
         evaluate.evaluate(run, config.EvalSettings(episodes=1, max_steps=6),
@@ -231,6 +231,21 @@ def test_evaluate_rejects_unknown_compare_settings(tiny_data, tmp_path):
                       compare=("tree_depth=2", "tree_depth=0"))  # fmt: skip
     assert (out / "results.json").read_text() == first  # another episode set: its own folder
     assert (out / "seed1/results.json").is_file()
+    # an execution setting compares on the same episodes and equals --eval.replan-every
+    every = config.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",), replan_every=1)
+    alone = evaluate.evaluate(run, every, compare=("tree_depth=0",))
+    assert (out.parent / "compare__tree_depth-0/replan1/results.json").is_file()
+    (out.parent / "compare__tree_depth-0/replan1/results.json").unlink()  # no reuse from it
+    plain = config.EvalSettings(episodes=2, max_steps=6, regimes=("2.5",))
+    both = evaluate.evaluate(run, plain, compare=("tree_depth=0", "tree_depth=0,replan_every=1"))
+    once, again = (both["settings"][k]["returns"] for k in both["settings"])
+    assert again == alone["settings"]["tree_depth=0"]["returns"] and once != again
+    assert "tree_depth=0,replan_every=1 - tree_depth=0" in both["paired"]
+    capsys.readouterr()
+    evaluate.evaluate(run, every, compare=("tree_depth=0",))  # reused from the compare file
+    assert "reusing the identical evaluation" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="replan_every takes a step count"):
+        evaluate.split_execution("replan_every=x", 0)
     # a per-depth setting's "/" does not nest folders
     name = evaluate.folder_name(["sample_temperature=1/0/0", "bc"])
     assert name == "sample_temperature-1_0_0__bc"
