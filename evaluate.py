@@ -343,14 +343,21 @@ primitive steps of each decision (``--eval.replan-every``), so that whole macro-
 the first action only compare on the same episodes."""
 
 
+def compare_items(text: str):
+    """The items of a ``--compare`` label: ``"a=1,b-c=2"`` -> (``a``, ``1``, ``a=1``), (``b_c``,
+    ``2``, ``b-c=2``)."""
+    for item in filter(None, text.split(",")):
+        key, _, value = item.partition("=")
+        yield key.strip().replace("-", "_"), value, item
+
+
 def split_execution(label: str, replan_every: int) -> tuple[str, int]:
     """A ``--compare`` label -> (its planner part, the replan_every it executes with):
     ``"tree_depth=0,replan_every=1"`` -> ``("tree_depth=0", 1)``; without an execution item,
     ``replan_every`` (the evaluation's)."""
     planner = []
-    for item in filter(None, label.split(",")):
-        key, _, value = item.partition("=")
-        if key.strip().replace("-", "_") in EXECUTION:
+    for key, value, item in compare_items(label):
+        if key in EXECUTION:
             if not value.strip().isdigit():
                 raise ValueError(f"--compare {item}: replan_every takes a step count, e.g. 1")
             replan_every = int(value)
@@ -359,12 +366,17 @@ def split_execution(label: str, replan_every: int) -> tuple[str, int]:
     return ",".join(planner) or "default", replan_every
 
 
+def label_settings(base: mcts.PlannerConfig, label: str, replan_every: int):
+    """A ``--compare`` label (or ``default``) -> (its planner settings, its replan_every)."""
+    text, every = split_execution(label, replan_every)
+    return (base if text == "default" else apply_overrides(base, text)), every
+
+
 def apply_overrides(cfg: mcts.PlannerConfig, text: str) -> mcts.PlannerConfig:
     """``"tree_depth=0,iterations=50"`` -> a copy of cfg with those fields changed."""
     changes = {}
-    for item in filter(None, text.split(",")):
-        key, _, value = item.partition("=")
-        key = key.strip().replace("-", "_").removeprefix("planner.")
+    for key, value, _ in compare_items(text):
+        key = key.removeprefix("planner.")
         if key not in {f.name for f in dataclasses.fields(cfg)}:
             names = ", ".join(f.name for f in dataclasses.fields(cfg))
             raise ValueError(f"unknown planner setting {key!r} in --compare; choose from {names}")
@@ -413,8 +425,7 @@ def evaluate(
         if label == BC:
             results["settings"][label] = evaluate_clone(run, slots, seeds, settings, key, prov)
             continue
-        text, every = split_execution(label, settings.replan_every)
-        pcfg = base if text == "default" else apply_overrides(base, text)
+        pcfg, every = label_settings(base, label, settings.replan_every)
         own = {**key, "replan_every": every}  # this setting's episodes and execution
         done, stale = cached_result(run_dir, own, dataclasses.asdict(pcfg), prov)
         if done is not None:
@@ -493,8 +504,7 @@ def record_videos(
     probe.close()
     rows = {}
     for label in list(compare) or ["default"]:
-        text, replan = split_execution(label, settings.replan_every)
-        pcfg = base if text == "default" else apply_overrides(base, text)
+        pcfg, replan = label_settings(base, label, settings.replan_every)
         ep = run_episodes(
             run, [slots[i] for i in first], [seeds[i] for i in first], pcfg,
             settings.max_steps, replan, f"video {label}", every, size,
