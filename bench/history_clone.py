@@ -15,7 +15,7 @@ in-context planner has nothing to infer that the current observation does not sa
 Shapes: ``k`` history steps, ``R`` episodes, ``o`` / ``a`` observation / action sizes;
 features ``o + k (o + a + 1)``.
 
-Writes ``<run>/eval/history_clone[_no_rewards]/results.{json,md}``.
+Writes ``<run>/eval/history_clone[_no_rewards][_block<n>][_set<s>]/results.{json,md}``.
 """
 
 import dataclasses
@@ -46,32 +46,56 @@ class HistoryConfig:
     rewards: bool = True
     """The history clone sees the past rewards (--no-rewards: observations and actions only,
     to tell what the rewards add)."""
+    reward_block: int = 1
+    """The past rewards as sums over blocks of this many steps, counted back from the current
+    step (3 = L: what the context tokens' G^(L) give the prior; 1: each step's own reward), to
+    tell whether per-step rewards carry what their macro-step sums do not."""
     eval_seed: int = 0
     steps: int = evaluate.BC_STEPS
     threads: int = 1
 
 
-def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int):
+def block_sums(rew: np.ndarray, t, k: int, block: int) -> np.ndarray:
+    """The rewards of steps t-1 .. t-k of ``rew`` ``(R, k + T)`` (k zeros in front, so step s
+    is column s + k), each replaced by the sum over its block of ``block`` steps counted back
+    from t (steps t-1 .. t-block, then t-block-1 ..; the oldest block cut at t-k) -> ``(R, [n,]
+    k)``."""
+    C = np.concatenate([np.zeros((rew.shape[0], 1)), np.cumsum(rew, 1)], 1)  # C[:, i] = sum_<i
+    out = []
+    for j in range(1, k + 1):
+        lo = (j - 1) // block * block + 1  # the block's most recent step back, and its oldest
+        hi = min(lo + block - 1, k)
+        out.append(C[:, t + k - lo + 1] - C[:, t + k - hi])
+    return np.stack(out, -1)
+
+
+def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int, block: int = 1):
     """Features at step t of R episodes with logs obs ``(R, T+1, o)``, act ``(R, T, a)``, rew
     ``(R, T)`` -> ``(R, o + k (o + a + 1))`` (or ``(R, n, ...)`` for steps t ``(n,)``): o_t,
-    then (o, a, r) of steps t-1 .. t-k, zero before the start."""
+    then (o, a, r) of steps t-1 .. t-k, zero before the start; with ``block`` > 1 each r is
+    its block's sum (``block_sums``)."""
     front = lambda x: np.concatenate([np.zeros((x.shape[0], k, *x.shape[2:]), x.dtype), x], 1)
     O, A, Rw = front(obs), front(act), front(rew[..., None])
+    if block > 1:
+        Rw = block_sums(Rw[..., 0], np.asarray(t), k, block)[..., None]  # (R, [n,] k, 1)
+        past = [np.concatenate([O[:, t + k - j], A[:, t + k - j], Rw[..., j - 1, :]], -1)
+                for j in range(1, k + 1)]  # fmt: skip
+        return np.concatenate([obs[:, t], *past], -1).astype(np.float32)
     past = [np.concatenate([x[:, t + k - j] for x in (O, A, Rw)], -1) for j in range(1, k + 1)]
     return np.concatenate([obs[:, t], *past], -1).astype(np.float32)
 
 
-def history_episodes(episodes: list[data.Episode], k: int) -> list[data.Episode]:
+def history_episodes(episodes: list[data.Episode], k: int, block: int = 1) -> list[data.Episode]:
     """Episodes whose observations are the ``stack_history`` features at every step
     (``fit_clone``'s input)."""
     steps = lambda e: np.arange(len(e.observations))
     return [dataclasses.replace(e, observations=stack_history(
-                e.observations[None], e.actions[None], e.rewards[None], steps(e), k)[0])
+                e.observations[None], e.actions[None], e.rewards[None], steps(e), k, block)[0])
             for e in episodes]  # fmt: skip
 
 
 @torch.no_grad()
-def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True) -> np.ndarray:
+def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True, block: int = 1):
     """The clone's mean action every step on the episodes ``seeds`` -> returns ``(R,)``
     (``rewards`` False: the clone's history holds zeros for the rewards)."""
     T = envs.get_spec(name).max_steps
@@ -80,7 +104,7 @@ def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True) -> 
     every = np.arange(len(seeds))
     for t in range(T):
         rew = hist.rew if rewards else np.zeros_like(hist.rew)
-        x = stack_history(hist.obs, hist.act, rew, t, k)
+        x = stack_history(hist.obs, hist.act, rew, t, k, block)
         hist.step(batch, every, np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0), t)
         if batch.done.all():
             break
@@ -98,10 +122,14 @@ def main(args: HistoryConfig) -> dict:
     scores = {}
     if not args.rewards:  # the past rewards read as zeros, in training and in the rollout
         train_eps = [dataclasses.replace(e, rewards=np.zeros_like(e.rewards)) for e in train_eps]
+    if args.reward_block < 1:
+        raise ValueError(f"--reward-block {args.reward_block}: give a block of 1 step or more")
     name = f"history {args.history}" + ("" if args.rewards else ", no rewards")
+    name += f", rewards summed over {args.reward_block} steps" if args.reward_block > 1 else ""
     for label, k in (("memoryless", 0), (name, args.history)):
-        pi = collect.fit_clone(history_episodes(train_eps, k), args.steps, cfg.seed).eval()
-        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards)
+        block = args.reward_block if k else 1
+        pi = collect.fit_clone(history_episodes(train_eps, k, block), args.steps, cfg.seed).eval()
+        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards, block)
         scores[label] = envs.normalized_score(cfg.env, returns)
         print(f"[{label}] mean normalized score {scores[label].mean():.1f}")
     (a, x), (b, y) = scores.items()
@@ -114,10 +142,12 @@ def main(args: HistoryConfig) -> dict:
           f"{d.mean():+.1f} ± {evaluate.standard_error(d):.1f} |"]  # fmt: skip
     text = "\n".join(md) + "\n"
     print(text)
-    out = (
-        Path(args.checkpoint) / "eval" / ("history_clone" + ("" if args.rewards else "_no_rewards"))
-    )
+    tag = ("" if args.rewards else "_no_rewards") + (
+        f"_block{args.reward_block}" if args.reward_block > 1 else "") + (
+        f"_set{args.eval_seed}" if args.eval_seed else "")  # fmt: skip
+    out = Path(args.checkpoint) / "eval" / ("history_clone" + tag)
     res = {"seeds": seeds, "history": args.history, "steps": args.steps, "rewards": args.rewards,
+           "reward_block": args.reward_block,
            "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
     data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
     data.atomic_write_text(out / "results.md", text)

@@ -142,6 +142,16 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     for t in (0, 1, 5):  # ... are what the rollout builds from its logs
         np.testing.assert_allclose(feats[t], hc.stack_history(o, a, r, t, 2)[0], rtol=1e-6)
     assert feats.shape[1] == 45 + 2 * (45 + 24 + 1) and (feats[0, 45:] == 0).all()
+    # --reward-block: each past reward is its block's sum, blocks counted back from t
+    summed = hc.history_episodes([e], 4, block=3)[0].observations
+    per_step = hc.history_episodes([e], 4)[0].observations
+    t, width = 7, 45 + 24 + 1
+    past_r = lambda x: x[t, 45:].reshape(4, width)[:, -1]
+    np.testing.assert_allclose(past_r(per_step), r[0, [6, 5, 4, 3]], rtol=1e-6)
+    block = [r[0, 4:7].sum()] * 3 + [r[0, 3]]  # steps 6-4, then 3 (the window ends there)
+    np.testing.assert_allclose(past_r(summed), block, rtol=1e-5)
+    assert np.array_equal(np.delete(summed, np.s_[45 + width - 1 :: width], 1),
+                          np.delete(per_step, np.s_[45 + width - 1 :: width], 1))  # fmt: skip
 
 
 def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path, monkeypatch):
