@@ -194,6 +194,11 @@ ADROIT_CPU_WIDTH = 256
 """Transformer width of both stages on Adroit in the ``cpu`` preset: the paper's Adroit width.
 On pen expert it adds 14.6 +- 5.6 to I-TAP over width 128 (two seeds x 50 paired episodes;
 docs/adroit.md); on Hopper width 256 gained nothing (docs/results.md), so MuJoCo keeps 128."""
+ADROIT_CPU_LAYERS = 4
+"""Transformer layers of both stages on Adroit in the ``cpu`` preset: the paper's 4 (MuJoCo's
+``cpu`` preset keeps 2). On pen expert, three seeds, over 2 layers: +3.8 +- 4.4 on the table's
+50 episodes and +9.0 +- 3.9 on a fresh set, +6.4 +- 2.9 over both (docs/adroit.md), at 1.4
+times the training time."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
@@ -229,8 +234,9 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         cfg.rqvae = dataclasses.replace(cfg.rqvae, depth=ADROIT_DEPTH.get(dataset, 3))
         cfg.eval = dataclasses.replace(cfg.eval, episodes=ADROIT_EPISODES)
     if adroit and preset == "cpu":
-        cfg.rqvae = dataclasses.replace(cfg.rqvae, width=ADROIT_CPU_WIDTH)
-        cfg.prior = dataclasses.replace(cfg.prior, width=ADROIT_CPU_WIDTH)
+        size = dict(width=ADROIT_CPU_WIDTH, n_layer=ADROIT_CPU_LAYERS)
+        cfg.rqvae = dataclasses.replace(cfg.rqvae, **size)
+        cfg.prior = dataclasses.replace(cfg.prior, **size)
     return sync(cfg)
 
 
