@@ -87,6 +87,14 @@ def test_adroit_presets_plan_over_distinct_completions(preset, dataset):
     assert cfg.rqvae.depth == config.ADROIT_DEPTH[dataset] == cfg.prior.depth
     assert cfg.planner.n_completions == 4 and cfg.planner.keep_frac == 0.1
     assert cfg.eval.episodes == config.ADROIT_EPISODES == 50  # one regime: 50, not MuJoCo's 5
+    # the paper's Adroit model size on both presets: width 256, 4 layers (MuJoCo cpu: 128, 2)
+    assert {cfg.rqvae.width, cfg.prior.width, cfg.rqvae.n_layer, cfg.prior.n_layer} == {256, 4}
+    hopper = config.preset_config(preset, "hopper")
+    assert (
+        hopper.prior.n_layer == 4
+        if preset == "paper"
+        else (hopper.prior.width, hopper.prior.n_layer) == (128, 2)
+    )
     # J = 4 completions of distinct depth-1 codes: 64 root candidates, kappa keeps 7 of them
     assert collect_keep(cfg) == 7
     with pytest.raises(ValueError, match="all the same stack"):
