@@ -58,15 +58,15 @@ class HistoryConfig:
 def block_sums(rew: np.ndarray, t, k: int, block: int) -> np.ndarray:
     """The rewards of steps t-1 .. t-k of ``rew`` ``(R, k + T)`` (k zeros in front, so step s
     is column s + k), each replaced by the sum over its block of ``block`` steps counted back
-    from t (steps t-1 .. t-block, then t-block-1 ..; the oldest block cut at t-k) -> ``(R, [n,]
-    k)``."""
+    from t (steps t-1 .. t-block, then t-block-1 ..; the oldest block cut at t-k) -> k arrays
+    ``(R, [n])``, step t-j's at j-1."""
     C = np.concatenate([np.zeros((rew.shape[0], 1)), np.cumsum(rew, 1)], 1)  # C[:, i] = sum_<i
     out = []
     for j in range(1, k + 1):
         lo = (j - 1) // block * block + 1  # the block's most recent step back, and its oldest
         hi = min(lo + block - 1, k)
         out.append(C[:, t + k - lo + 1] - C[:, t + k - hi])
-    return np.stack(out, -1)
+    return out
 
 
 def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int, block: int = 1):
@@ -76,12 +76,12 @@ def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int, 
     its block's sum (``block_sums``)."""
     front = lambda x: np.concatenate([np.zeros((x.shape[0], k, *x.shape[2:]), x.dtype), x], 1)
     O, A, Rw = front(obs), front(act), front(rew[..., None])
+    back = range(1, k + 1)
     if block > 1:
-        Rw = block_sums(Rw[..., 0], np.asarray(t), k, block)[..., None]  # (R, [n,] k, 1)
-        past = [np.concatenate([O[:, t + k - j], A[:, t + k - j], Rw[..., j - 1, :]], -1)
-                for j in range(1, k + 1)]  # fmt: skip
-        return np.concatenate([obs[:, t], *past], -1).astype(np.float32)
-    past = [np.concatenate([x[:, t + k - j] for x in (O, A, Rw)], -1) for j in range(1, k + 1)]
+        r = [x[..., None] for x in block_sums(Rw[..., 0], t, k, block)]
+    else:
+        r = [Rw[:, t + k - j] for j in back]
+    past = [np.concatenate([O[:, t + k - j], A[:, t + k - j], rj], -1) for j, rj in zip(back, r)]
     return np.concatenate([obs[:, t], *past], -1).astype(np.float32)
 
 
@@ -117,13 +117,13 @@ def main(args: HistoryConfig) -> dict:
     cfg = config.load_config(args.checkpoint)
     if cfg.env not in envs.ADROIT:
         raise ValueError(f"{cfg.env}: this diagnostic is for the Adroit POMDP runs")
+    if args.reward_block < 1:
+        raise ValueError(f"--reward-block {args.reward_block}: give a block of 1 step or more")
     train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
     seeds = evaluate.episode_seeds(args.eval_seed, args.episodes)
     scores = {}
     if not args.rewards:  # the past rewards read as zeros, in training and in the rollout
         train_eps = [dataclasses.replace(e, rewards=np.zeros_like(e.rewards)) for e in train_eps]
-    if args.reward_block < 1:
-        raise ValueError(f"--reward-block {args.reward_block}: give a block of 1 step or more")
     name = f"history {args.history}" + ("" if args.rewards else ", no rewards")
     name += f", rewards summed over {args.reward_block} steps" if args.reward_block > 1 else ""
     for label, k in (("memoryless", 0), (name, args.history)):
