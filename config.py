@@ -275,6 +275,7 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
         codebook_size=cfg.rqvae.codebook_size,
         depth=cfg.rqvae.depth,
         action_size=cfg.macro_len * act_dim if cfg.prior.action_loss > 0 else 0,
+        macro_len=cfg.macro_len,
     )
     cfg.planner = dataclasses.replace(cfg.planner, macro_len=cfg.macro_len, gamma=cfg.gamma)
     if cfg.planner.n_completions > 1 and cfg.rqvae.depth == 1:
@@ -467,7 +468,7 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> Run:
     rq = rqvae.RQVAE.from_checkpoint(evaluated_weights(rq_ck), cfg.rqvae).to(device)
     pr = prior.load(evaluated_weights(pr_ck), cfg.prior).to(device)
     norm = data.Normalizer.from_state_dict(rq_ck["normalizer"])
-    return Run(run, prior.planner_model(rq, pr), norm, cfg)
+    return Run(run, prior.planner_model(rq, pr, cfg.gamma), norm, cfg)
 
 
 def export_run(run_dir: str | Path, out: str | Path, weights: str = "average") -> Path:

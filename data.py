@@ -58,9 +58,15 @@ class TokenLayout:
 
     @property
     def seen(self) -> slice:
-        """``[G^(L), o]``: what the agent knows of a past token beside its codes (the prior's
-        optional inputs, ``prior.PriorConfig.context_returns`` / ``context_obs``)."""
+        """``[G^(L), o]``: the fields of a token that the agent knows of a past token beside
+        its codes (with its L per-step rewards, ``seen_features``: the prior's optional
+        inputs, ``prior.PriorConfig.context_returns`` / ``context_obs`` / ``context_rewards``)."""
         return slice(GL_IDX, OBS_START + self.obs_dim)
+
+    @property
+    def seen_size(self) -> int:
+        """``1 + obs_dim + L``: the features of ``seen_features``, ``[G^(L), o, r_1..r_L]``."""
+        return 1 + self.obs_dim + self.L
 
     @property
     def act(self) -> slice:
@@ -92,6 +98,22 @@ class TokenLayout:
             "obs": x[..., self.obs],
             "actions": x[..., self.act].reshape(*x.shape[:-1], self.L, self.act_dim),
         }
+
+
+def seen_features(layout: TokenLayout, tokens, rewards):
+    """What the agent saw of tokens beside their codes, ``[G^(L), o, r_1..r_L]`` ``(...,
+    1 + obs_dim + L)``: tokens ``(..., F)`` and their per-step rewards ``(..., L)``, both in
+    env units, numpy arrays or torch tensors."""
+    if isinstance(tokens, torch.Tensor):
+        return torch.cat([tokens[..., layout.seen], rewards.to(tokens.dtype)], -1)
+    return np.concatenate([tokens[..., layout.seen], rewards.astype(tokens.dtype)], -1)
+
+
+def spread_return(GL, L: int, gamma: float):
+    """The L equal per-step rewards whose discounted sum is ``GL``: ``(...)`` -> ``(..., L)``
+    (where only a token's G^(L) is known, e.g. a stack the planner appended to a context)."""
+    r = GL[..., None] / sum(gamma**i for i in range(L))
+    return r.expand(*GL.shape, L) if isinstance(GL, torch.Tensor) else np.repeat(r, L, -1)
 
 
 # --------------------------------------------------------------------------- dataset type
@@ -418,8 +440,9 @@ class TokenTable:
     """All episodes flattened so that any token of any episode is one numpy gather.
 
     Per episode e of length T_e it stores T_e + 1 rows of (G, G^(L), o) and T_e + L rows of
-    actions (the last L zero), so a token at time t >= T_e is ``[0, 0, o_T, 0]``: the absorbing
-    token when the episode terminated (and ``absorbing``), end padding when it was truncated.
+    actions and of rewards (the last L zero), so a token at time t >= T_e is ``[0, 0, o_T, 0]``
+    with zero rewards: the absorbing token when the episode terminated (and ``absorbing``),
+    end padding when it was truncated.
     """
 
     def __init__(self, episodes: list[Episode], L: int, gamma: float, absorbing: bool = False):
@@ -434,6 +457,7 @@ class TokenTable:
         self.obs = np.concatenate([ep.observations for ep in episodes]).astype(np.float32)
         zeros = np.zeros((L, self.act_dim), np.float32)
         self.act = np.concatenate([np.concatenate([ep.actions, zeros]) for ep in episodes])
+        self.rew = np.concatenate([np.r_[ep.rewards, np.zeros(L)] for ep in episodes])
         self.regime = np.array([ep.regime for ep in episodes])
         self.absorbing = np.array([absorbing and bool(ep.terminations[-1]) for ep in episodes])
         self.layout = TokenLayout(self.obs_dim, self.act_dim, L)
@@ -444,6 +468,11 @@ class TokenTable:
         ok = np.ones(len(self.G), bool)
         ok[self.row0 + self.lengths] = False
         return ok
+
+    def step_rows(self) -> np.ndarray:
+        """``(steps,)`` the rows of the action and reward tables that hold a real step (not
+        the L zero rows after each episode)."""
+        return np.concatenate([a0 + np.arange(n) for a0, n in zip(self.act0, self.lengths)])
 
     def tokens(self, ep: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tokens at episode ``ep`` and primitive time ``t`` (same shape S, t may be < 0 or
@@ -459,6 +488,13 @@ class TokenTable:
         out = self.layout.build(self.G[row], self.GL[row], self.obs[row], self.act[a_idx])
         out[t < 0] = 0.0
         return out, (t >= 0) & ((t < T_e) | self.absorbing[ep])
+
+    def rewards(self, ep: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The L per-step rewards ``(*S, L)`` float32 of the tokens ``tokens(ep, t)`` (env
+        units; zero past the end and at left pads)."""
+        tc = np.clip(t, 0, self.lengths[ep])
+        r = self.rew[self.act0[ep][..., None] + tc[..., None] + np.arange(self.L)]
+        return np.where((t < 0)[..., None], 0.0, r).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- normalizer
@@ -479,9 +515,7 @@ class Normalizer:
     @classmethod
     def fit(cls, table: TokenTable) -> Normalizer:
         row_ok = table.token_rows()
-        act_rows = np.concatenate(
-            [table.act[a0 : a0 + n] for a0, n in zip(table.act0, table.lengths)]
-        )
+        act_rows = table.act[table.step_rows()]
         mean = np.concatenate(
             [
                 [table.G[row_ok].mean(), table.GL[row_ok].mean()],
@@ -538,6 +572,7 @@ class Chunk:
     pad: torch.Tensor  # (B, T) bool: left pad before the episode start
     valid: torch.Tensor  # (B, T) bool: a real token (loss mask)
     regime: torch.Tensor  # (B,) the episode's regime (for analysis only)
+    rewards: torch.Tensor  # (B, T, L) each token's per-step rewards, env units, zero at pads
 
 
 class ChunkSampler:
@@ -573,7 +608,8 @@ class ChunkSampler:
         """Chunks whose current token is at (episode ``ep``, time ``t``), both ``(B,)``."""
         offsets = (np.arange(self.c + 2) - self.c) * self.L
         times = t[:, None] + offsets  # (B, T)
-        tokens, real = self.table.tokens(np.broadcast_to(ep[:, None], times.shape), times)
+        eps = np.broadcast_to(ep[:, None], times.shape)
+        tokens, real = self.table.tokens(eps, times)
         tokens = self.normalizer.normalize(tokens)
         pad = times < 0
         tokens[pad] = 0.0
@@ -582,6 +618,7 @@ class ChunkSampler:
             torch.from_numpy(pad),
             torch.from_numpy(real),
             torch.from_numpy(self.table.regime[ep].astype(np.float32)),
+            torch.from_numpy(self.table.rewards(eps, times)),
         )
 
     def sample_index(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:

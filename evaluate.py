@@ -116,20 +116,21 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     """Context tokens at times ``t - cL .. t - L`` of the episodes ``live``, normalized with
     ``norm`` and zero at pads, as ``data.ChunkSampler`` lays out a chunk's context (G = 0: the
     encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start), and
-    what the agent saw of them, ``seen = [G^(L), o]`` in env units ``(R, c, 1 + obs_dim)``
-    (zero at pads), from the real rewards and observations."""
+    what the agent saw of them, ``seen = [G^(L), o, r_1..r_L]`` in env units ``(R, c, 1 +
+    obs_dim + L)`` (zero at pads), from the real rewards and observations."""
     obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
     layout = data.TokenLayout(obs.shape[-1], act.shape[-1], L)
     starts = t + (np.arange(c) - c) * L  # (c,)
     steps = np.clip(starts, 0, None)[:, None] + np.arange(L)  # (c, L)
-    GL = rew[:, steps] @ gamma ** np.arange(L)  # (R, c)
+    r = rew[:, steps]  # (R, c, L)
+    GL = r @ gamma ** np.arange(L)  # (R, c)
     raw = layout.build(0.0, GL, obs[:, steps[:, 0]], act[:, steps])
     pad = np.broadcast_to(starts < 0, GL.shape).copy()
-    raw[pad] = 0.0
+    raw[pad], r[pad] = 0.0, 0.0
     tokens = norm.normalize(raw)
     tokens[pad] = 0.0
     tokens[..., layout.G] = 0.0
-    return tokens, pad, np.ascontiguousarray(raw[..., layout.seen])
+    return tokens, pad, data.seen_features(layout, raw, r)
 
 
 @dataclass
@@ -139,7 +140,7 @@ class Decision:
     obs: torch.Tensor  # (R, obs_dim) env units
     codes: torch.Tensor  # (R, c, D) context code stacks
     pad: torch.Tensor  # (R, c)
-    seen: torch.Tensor  # (R, c, 1 + obs_dim) the context's [G^(L), o], env units, real
+    seen: torch.Tensor  # (R, c, 1 + obs_dim + L) the context's [G^(L), o, r], env units, real
     plan: mcts.Plan
 
 

@@ -7,11 +7,11 @@ Space" (``build_tree`` follows it step by step) and ``SampleStack``.
 A decision node is ``(o, ctx)``: an observation and the last c code stacks. An edge out of it
 is a code stack k. Its score is ``mean_n [G^(L)(k) + gamma^L G(y_next^n)]`` over N outcome
 stacks sampled from the prior and decoded; the successor node is ``(mean_n o_next^n,
-ctx[1:] + [k])`` (for a model that reads the context's rewards, their G^(L) slide with it:
-the real ones, then the decoded G^(L) of the path's stacks). The tree is built level by
-level, every stage of a level one batched model call over all nodes of all R roots, then
-searched with P-UCT for a fixed number of iterations: plain loops over each tree's flat
-arrays, compiled by numba (``search_tree``; no model calls).
+ctx[1:] + [k])`` (for a model that reads the context's rewards, they slide with it: the
+real ones, then the decoded G^(L) of the path's stacks, spread evenly over their L steps).
+The tree is built level by level, every stage of a level one batched model call over all
+nodes of all R roots, then searched with P-UCT for a fixed number of iterations: plain loops
+over each tree's flat arrays, compiled by numba (``search_tree``; no model calls).
 
 This file imports no model: the planner talks to the RQ-VAE + prior through
 ``PlannerModel`` (the real adapter is ``prior.LatentModel``; the tests use a fake).
@@ -29,6 +29,8 @@ from typing import Protocol
 import numba
 import numpy as np
 import torch
+
+import data
 
 
 @dataclass
@@ -98,10 +100,11 @@ class PlannerModel(Protocol):
     values there); every other call is about candidates of those P nodes."""
 
     def node(self, obs, ctx, pad, seen=None):
-        """Per-node state for the calls below; ``seen`` ``(P, c, 1 + obs_dim)``: the context
-        tokens' [G^(L), o] in env units (at the root the real rewards and observations; for
-        the stacks a node's path appended, each stack's decoded G^(L) and the observation of
-        the node it left), or None (a model that reads them uses its own estimate)."""
+        """Per-node state for the calls below; ``seen`` ``(P, c, 1 + obs_dim + L)``: the
+        context tokens' [G^(L), o, r_1..r_L] in env units (at the root the real rewards and
+        observations; for the stacks a node's path appended, each stack's decoded G^(L), the
+        observation of the node it left and ``seen_of_stack``'s per-step rewards), or None (a
+        model that reads them uses its own estimate)."""
 
     def sample(self, node, n_coarse: int, n_complete: int, u, temperature, top):
         """Candidate stacks ``(P, S, D)`` and untempered log-probs ``(P, S)``, drawn with
@@ -174,6 +177,22 @@ def keep_count(n_candidates, keep_frac: float):
     return max(1, math.ceil(x))
 
 
+def seen_of_stack(GL, obs, width: int, cfg: PlannerConfig) -> torch.Tensor:
+    """What a child's context holds of the stack its parent played, in the layout of ``seen``
+    ``(..., width)``: its decoded G^(L) ``(...)``, the parent's observation ``(..., obs_dim)``
+    and, where ``seen`` has per-step rewards (width ``1 + obs_dim + L``), L equal rewards
+    with that G^(L) (``data.spread_return``; the decoder predicts no per-step rewards)."""
+    new = torch.cat([GL.unsqueeze(-1), obs], -1)
+    if width == new.shape[-1]:
+        return new
+    L = cfg.macro_len
+    if width != new.shape[-1] + L:
+        raise ValueError(f"seen has {width} features, not 1 + obs_dim (+ L = {L})")
+    # NOTE(deviation): inside the tree the prior reads a path's own stacks' per-step rewards
+    # as equal shares of their G^(L) (the real ones only for the context before the root)
+    return torch.cat([new, data.spread_return(GL, L, cfg.gamma)], -1)
+
+
 def slide(x: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
     """The contexts of each node's kept children, ``x[1:] + [new]``: x ``(P, c, ...)`` per
     node, new ``(P, K, ...)`` per kept child -> ``(P, K, c, ...)``."""
@@ -238,7 +257,7 @@ def expand_level(
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``,
-    seen ``(R, W, c, 1 + obs_dim)`` the contexts' [G^(L), o] or None.
+    seen ``(R, W, c, 1 + obs_dim + L)`` the contexts' [G^(L), o, r_1..r_L] or None.
     Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
     per root, for ``value=blind`` only; ``greedy_first``: the greedy stack replaces each
     node's first sample, ``root_greedy``). Returns per kept child slot
@@ -301,7 +320,7 @@ def expand_level(
     child_seen = None
     if seen is not None:
         parent_obs = obs.reshape(P, 1, -1).expand(-1, K, -1)
-        new = torch.cat([pick(own_GL).unsqueeze(-1), parent_obs], -1)  # (P, K, 1 + obs_dim)
+        new = seen_of_stack(pick(own_GL), parent_obs, seen.shape[-1], cfg)
         child_seen = slide(seen, new).reshape(R, W * K, c, -1)
     return dict(
         logit=host[..., 0],

@@ -11,16 +11,18 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
   ``[h_t, depth embedding l, sum_{j<l} e(k_{t,j})]``. A stack is never expanded into D tokens.
 * ``prior_nll``, ``top_k_temp_cat``, batched sampling / log-probabilities for the planner.
 * Optional, not in the paper: what the agent saw of each context token beside its codes,
-  ``seen = [G^(L), o]`` in env units, added to the embedding of its stack --
-  ``context_returns`` its real G^(L) on a symlog scale (the reward reaches the prior even
-  where the codes dropped it), ``context_obs`` its first observation (the codes are
-  observation-conditioned: without it the prior reads the context's actions and rewards
-  only relative to an observation it never sees).
+  ``seen = [G^(L), o, r_1..r_L]`` in env units (``data.seen_features``), added to the
+  embedding of its stack -- ``context_returns`` its real G^(L) on a symlog scale (the
+  reward reaches the prior even where the codes dropped it), ``context_obs`` its first
+  observation (the codes are observation-conditioned: without it the prior reads the
+  context's actions and rewards only relative to an observation it never sees),
+  ``context_rewards`` its L per-step rewards on a symlog scale (what a sum over the macro
+  step averages away: on pen each reward is one equation in the hidden goal).
 * Optional loss terms, not in the paper: ``action_loss`` (a linear read-out of the current
   state regressing the data's macro-action) and ``depth_weights`` (per-depth NLL weights).
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
-``w`` width, ``n`` samples per row, ``1 + obs_dim`` the features of ``seen``.
+``w`` width, ``n`` samples per row, ``1 + obs_dim + L`` the features of ``seen``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import data
 from rqvae import CausalTransformer, load_config
 
 
@@ -58,6 +61,11 @@ class PriorConfig:
     context_obs: bool = False
     """Also read each context token's real first observation beside its codes (DESIGN.md
     "The context's rewards"; off: the paper's prior, which sees only the current one)."""
+    context_rewards: bool = False
+    """Also read each context token's L real per-step rewards (symlog, standardized) beside
+    its codes (DESIGN.md "The context's rewards"; off: the paper's prior, codes only)."""
+    macro_len: int = 3
+    """L (set from the run): the per-step rewards of a context token (``context_rewards``)."""
     action_loss: float = 0.0
     """Weight of an auxiliary loss: a linear read-out of the current position's trunk state
     regresses the data's macro-action there (normalized units), so the state must carry what
@@ -76,8 +84,9 @@ class PriorConfig:
 
     @property
     def reads_seen(self) -> bool:
-        """Whether the prior reads ``seen`` (the context's real G^(L) and observations)."""
-        return self.context_returns or self.context_obs
+        """Whether the prior reads ``seen`` (the context's real G^(L), observations or
+        per-step rewards)."""
+        return self.context_returns or self.context_obs or self.context_rewards
 
 
 PRIOR_PRESETS = {
@@ -110,8 +119,9 @@ def symlog(x):
 
 
 def return_stats(gl: np.ndarray) -> tuple[float, float]:
-    """Mean and std of ``symlog(G^(L))`` over a dataset's tokens ``(N,)``: the standardization
-    of the context rewards the prior reads (``context_returns``)."""
+    """Mean and std of ``symlog(x)`` over a dataset's G^(L) (or per-step rewards) ``(N,)``:
+    the standardization of the context rewards the prior reads (``context_returns``,
+    ``context_rewards``)."""
     z = symlog(np.asarray(gl, np.float64))
     return float(z.mean()), float(max(z.std(), 1e-3))
 
@@ -190,7 +200,9 @@ def per_depth(values: float | Sequence[float], depth: int) -> list[float]:
 class Prior(nn.Module):
     """Temporal trunk + shared MLP depth head (Sec. 3.2)."""
 
-    def __init__(self, cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0)):
+    def __init__(
+        self, cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0), r_stats=(0.0, 1.0)
+    ):
         super().__init__()
         self.cfg = cfg
         w, K, D = cfg.width, cfg.codebook_size, cfg.depth
@@ -213,9 +225,12 @@ class Prior(nn.Module):
             # (bonuses) with the small part that carries the hidden variable, and what that
             # part says can depend on the observation it was earned in (pen: the pen's
             # orientation times the hidden goal's) -- only a joint nonlinear read has both
-            n_in = int(cfg.context_returns) + cfg.obs_dim * int(cfg.context_obs)
+            n_in = (int(cfg.context_returns) + cfg.obs_dim * int(cfg.context_obs)
+                    + cfg.macro_len * int(cfg.context_rewards))  # fmt: skip
             self.seen_emb = nn.Sequential(nn.Linear(n_in, w), nn.GELU(), nn.Linear(w, w))
             self.register_buffer("gl_stats", torch.tensor(gl_stats, dtype=torch.float32))
+            if cfg.context_rewards:
+                self.register_buffer("r_stats", torch.tensor(r_stats, dtype=torch.float32))
         if cfg.action_loss > 0:
             if cfg.action_size <= 0:
                 raise ValueError("action_loss needs action_size = L x act_dim (config.sync)")
@@ -224,18 +239,23 @@ class Prior(nn.Module):
 
     def seen_features(self, seen, pad, start: int):
         """What the trunk adds for what the agent saw of the context tokens at positions
-        ``start ..``: seen ``(B, T', 1 + obs_dim)`` = [G^(L), o] in env units -> ``(B, T', w)``,
-        ``seen_emb`` of the standardized ``symlog(G^(L))`` (``context_returns``) beside the
-        normalized observation (``context_obs``); zero on pads and from
-        the current token on (position c: its G^(L) is what the planner predicts, masked as
-        in the encoder; its observation is the current one, read at every position)."""
+        ``start ..``: seen ``(B, T', 1 + obs_dim + L)`` = [G^(L), o, r_1..r_L] in env units ->
+        ``(B, T', w)``, ``seen_emb`` of the standardized ``symlog(G^(L))``
+        (``context_returns``), the normalized observation (``context_obs``) and the
+        standardized ``symlog`` of the per-step rewards (``context_rewards``); zero on pads
+        and from the current token on (position c: its rewards are what the planner
+        predicts, masked as in the encoder; its observation is the current one, read at
+        every position)."""
         pos = start + torch.arange(pad.shape[1], device=pad.device)
         known = (~pad & (pos < self.cfg.context_len)).unsqueeze(-1)
         x = []
         if self.cfg.context_returns:
             x.append((symlog(seen[..., :1]) - self.gl_stats[0]) / self.gl_stats[1])
+        o_end = 1 + self.cfg.obs_dim
         if self.cfg.context_obs:
-            x.append((seen[..., 1:] - self.obs_mean) / self.obs_std)
+            x.append((seen[..., 1:o_end] - self.obs_mean) / self.obs_std)
+        if self.cfg.context_rewards:
+            x.append((symlog(seen[..., o_end:]) - self.r_stats[0]) / self.r_stats[1])
         return self.seen_emb(torch.where(known, torch.cat(x, -1), 0.0)) * known
 
     def trunk_states(
@@ -243,9 +263,9 @@ class Prior(nn.Module):
     ):
         """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
         ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``,
-        ``seen`` ``(B, T', 1 + obs_dim)`` those tokens' [G^(L), o] in env units (read with
-        ``context_returns`` / ``context_obs`` only; required there when a context position is
-        among them).
+        ``seen`` ``(B, T', 1 + obs_dim + L)`` those tokens' [G^(L), o, r_1..r_L] in env units
+        (read with ``context_returns`` / ``context_obs`` / ``context_rewards`` only; required
+        there when a context position is among them).
 
         Position t reads the stack of t-1, so with ``first`` (a call from position 0) the
         start vector is prepended and h has ``T'+1`` rows: ``h[:, t]`` predicts the stack at
@@ -258,7 +278,8 @@ class Prior(nn.Module):
             if seen is None:
                 raise ValueError(
                     "this prior reads what the agent saw of its context (context_returns / "
-                    "context_obs): pass seen, the context tokens' [G^(L), o] in env units"
+                    "context_obs / context_rewards): pass seen, the context tokens' [G^(L), "
+                    "o, r_1..r_L] in env units (data.seen_features)"
                 )
             e = e + self.seen_features(seen, pad, start)
         e = torch.where(pad.unsqueeze(-1), self.pad, e)
@@ -291,8 +312,8 @@ class Prior(nn.Module):
 
     def forward(self, codes, pad, obs, seen=None, read_actions: bool = False):
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
-        (``seen`` ``(B, T, 1 + obs_dim)``: the tokens' [G^(L), o], env units, for a prior
-        that reads it); with ``read_actions`` also the action read-out of the current
+        (``seen`` ``(B, T, 1 + obs_dim + L)``: the tokens' [G^(L), o, r_1..r_L], env units,
+        for a prior that reads it); with ``read_actions`` also the action read-out of the current
         position ``(B, action_size)`` (``action_loss``; in the forward, so that a
         DistributedDataParallel wrapper syncs its gradients)."""
         h = self.states(codes, pad, obs, seen)
@@ -320,8 +341,9 @@ class Prior(nn.Module):
 
     def context_state(self, obs, ctx, pad, seen=None):
         """Trunk over a context: obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad
-        ``(N, c)``, seen ``(N, c, 1 + obs_dim)`` the context's [G^(L), o] (for a prior that
-        reads it) -> h ``(N, w)`` predicting the current stack (position c), and the cache."""
+        ``(N, c)``, seen ``(N, c, 1 + obs_dim + L)`` the context's [G^(L), o, r_1..r_L] (for
+        a prior that reads it) -> h ``(N, w)`` predicting the current stack (position c),
+        and the cache."""
         h, cache = self.trunk_states(ctx, pad, obs, seen=seen)
         return h[:, -1], cache
 
@@ -393,10 +415,13 @@ class Prior(nn.Module):
 # ``sample_from``, ``checkpoint`` (README "Changing the method").
 
 
-def build(cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0)) -> Prior:
+def build(
+    cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0), r_stats=(0.0, 1.0)
+) -> Prior:
     """The stage-2 model of ``cfg``; ``obs_mean`` / ``obs_std`` normalize its observation,
-    ``gl_stats`` (``return_stats``) the context rewards it reads with ``context_returns``."""
-    return Prior(cfg, obs_mean, obs_std, gl_stats)
+    ``gl_stats`` / ``r_stats`` (``return_stats`` of the data's G^(L) / per-step rewards) the
+    context rewards it reads with ``context_returns`` / ``context_rewards``."""
+    return Prior(cfg, obs_mean, obs_std, gl_stats, r_stats)
 
 
 def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
@@ -414,8 +439,8 @@ def action_mse(pred, target, mask) -> torch.Tensor:
 def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
     """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
     ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, seen ``(B, T, 1 +
-    obs_dim)`` the tokens' [G^(L), o] in env units (read only by a prior with
-    ``context_returns`` / ``context_obs``); actions ``(B, L * act_dim)`` the current token's
+    obs_dim + L)`` the tokens' [G^(L), o, r_1..r_L] in env units (read only by a prior that
+    reads them, ``reads_seen``); actions ``(B, L * act_dim)`` the current token's
     macro-action, normalized (read only with ``action_loss``). -> ``prior_nll``'s dict and
     ``loss``, what to minimize: the NLL (over depths weighted by ``depth_weights``), plus
     ``action_loss`` times ``action_mse``."""
@@ -454,19 +479,21 @@ class LatentModel:
     Shapes: P nodes, S candidates, n outcomes.
     """
 
-    def __init__(self, rqvae_model, prior_model: Prior):
+    def __init__(self, rqvae_model, prior_model: Prior, gamma: float = 0.99):
         check_compatible(prior_model.cfg, rqvae_model.cfg)
         self.rq, self.prior = rqvae_model.eval(), prior_model.eval()
-        self.c = prior_model.cfg.context_len
+        self.c, self.gamma = prior_model.cfg.context_len, gamma
 
     @torch.inference_mode()
     def node(self, obs, ctx, pad, seen=None) -> dict:
         """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, seen ``(P, c, 1 +
-        obs_dim)`` the context's [G^(L), o] in env units where known (None: the decoder's
-        reconstruction of them from the codes; read only by a prior that reads them)."""
+        obs_dim + L)`` the context's [G^(L), o, r_1..r_L] in env units where known (None: the
+        decoder's reconstruction of them from the codes, its G^(L) spread evenly over the L
+        steps; read only by a prior that reads them)."""
         x, dcache = self.rq.decode(ctx, pad, obs)
         if seen is None and self.prior.cfg.reads_seen:
-            seen = x[..., self.rq.cfg.layout.seen]
+            lay, gamma = self.rq.cfg.layout, self.gamma
+            seen = data.seen_features(lay, x, data.spread_return(x[..., lay.GL], lay.L, gamma))
         h, pcache = self.prior.context_state(obs, ctx, pad, seen)
         return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 
@@ -547,6 +574,7 @@ class LatentModel:
         return self.decode_current(node, stack[:, None])["actions"][:, 0]
 
 
-def planner_model(rqvae_model, prior_model) -> LatentModel:
-    """The frozen stage-1 and stage-2 models as the planner's ``mcts.PlannerModel``."""
-    return LatentModel(rqvae_model, prior_model)
+def planner_model(rqvae_model, prior_model, gamma: float = 0.99) -> LatentModel:
+    """The frozen stage-1 and stage-2 models as the planner's ``mcts.PlannerModel``
+    (``gamma``: the run's, for a context's G^(L) spread over its steps)."""
+    return LatentModel(rqvae_model, prior_model, gamma)

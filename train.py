@@ -415,10 +415,12 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     rq.eval().requires_grad_(False)
 
     # stage 2: prior on the frozen RQ-VAE's codes (per batch; in long runs a table of them)
-    c, o, seen = cfg.context_len, cfg.rqvae.layout.obs, cfg.rqvae.layout.seen
-    act = cfg.rqvae.layout.act
-    gl_stats = prior.return_stats(sampler.table.GL[sampler.table.token_rows()])
-    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats).to(device)
+    lay = cfg.rqvae.layout
+    c, o, act = cfg.context_len, lay.obs, lay.act
+    tab = sampler.table
+    gl_stats = prior.return_stats(tab.GL[tab.token_rows()])
+    r_stats = prior.return_stats(tab.rew[tab.step_rows()])
+    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats, r_stats).to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
     std_o = torch.as_tensor(norm.std[o], device=device)
     val_tokens, val_pad, val_valid = to(val_chunk)
@@ -428,23 +430,25 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     pr_loss = compiled(prior.loss, "the prior's loss") if fast else prior.loss
 
-    def prior_batch(tokens, pad, valid, codes, net=pr):
+    def prior_batch(tokens, pad, valid, codes, rewards, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        known = None  # [G^(L), o] in env units, for a prior that reads them
+        known = None  # [G^(L), o, r_1..r_L] in env units, for a prior that reads them
         if cfg.prior.reads_seen:
-            known = norm.unnormalize(tokens[..., seen], seen.start, seen.stop)
+            known = data.seen_features(lay, norm.unnormalize(tokens), rewards)
         acts = tokens[:, c, act] if cfg.prior.action_loss > 0 else None  # normalized
         return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)
-        tokens, pad, valid = to(sampler.chunk_of(idx))
+        chunk = sampler.chunk_of(idx)
+        tokens, pad, valid = to(chunk)
         with torch.autocast(torch.device(device).type, enabled=False):
             codes = table.codes(rq, idx, tokens, pad)  # fp32: the codes the planner will see
-        out = prior_batch(tokens, pad, valid, codes, net)
+        out = prior_batch(tokens, pad, valid, codes, chunk.rewards.to(device), net)
         return out["loss"], out
 
-    pr_val = lambda: prior_batch(val_tokens, val_pad, val_valid, val_codes)
+    val_rewards = val_chunk.rewards.to(device)
+    pr_val = lambda: prior_batch(val_tokens, val_pad, val_valid, val_codes, val_rewards)
     saved_pr = {**saved, "rqvae_file": str(run / "rqvae.pt")}  # the stage-1 file it used
     train_stage(job, "prior", pr, pr_step, pr_val, cfg.stage2, saved_pr)
     if logger:

@@ -6,8 +6,8 @@ choice moves with the context's rewards (a diagnostic, not a test).
 On held-out chunks (the run's validation episodes), with the agent's own pipeline: the c
 context tokens are encoded to codes by the RQ-VAE, and the prior's state ``h`` at the current
 token is ``Prior.context_state(current observation, context codes, seen)`` (``seen``, the
-context's real G^(L) and observations, read only by a ``context_returns`` / ``context_obs``
-prior), the state that picks the stack the agent plays.
+context's real G^(L), observations and per-step rewards, read only by a ``context_returns`` /
+``context_obs`` / ``context_rewards`` prior), the state that picks the stack the agent plays.
 
 (a) **Probe.** Ridge regression from ``h`` to the hidden variable -- the episode's force
     regime on Stochastic MuJoCo; on a POMDP run the masked observation channels (pen: the
@@ -20,7 +20,8 @@ prior), the state that picks the stack the agent plays.
 (b) **Sensitivity.** The KL divergence of the prior's depth-1 distribution, and the share of
     chunks whose greedy depth-1 code changes, when every context token's G^(L) is shifted by
     ``--shift`` of its spread in the data (or ``--gl-shift`` in env units; then re-encoded,
-    and read raw by a ``context_returns`` prior), against the same shift of the context
+    and read raw by a ``context_returns`` prior; each of its L per-step rewards shifted by the
+    equal share, read by a ``context_rewards`` prior), against the same shift of the context
     tokens' observations.
 
 Writes ``<run>/eval/probe[/before<N>]/probe.{json,md}``.
@@ -93,20 +94,21 @@ def held_out_chunks(cfg: config.TrainConfig, norm, n: int, before: int = 0):
 
 
 @torch.no_grad()
-def prior_state(run: config.Run, tokens, pad, blank: bool = False, own_seen: bool = False):
-    """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)``;
-    ``own_seen``: a prior that reads the context's real [G^(L), o] (``context_returns`` /
-    ``context_obs``) reads what its codes reconstruct instead (what the raw inputs add beyond
-    the codes)."""
+def prior_state(run: config.Run, tokens, pad, rewards, blank: bool = False, own_seen: bool = False):
+    """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)`` with
+    per-step rewards ``(B, T, L)``; ``own_seen``: a prior that reads the context's real
+    [G^(L), o, r_1..r_L] (``reads_seen``) reads what its codes reconstruct instead (what the
+    raw inputs add beyond the codes)."""
     rq, pr, c = run.model.rq, run.model.prior, run.cfg.context_len
     lay = run.cfg.rqvae.layout
     ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
     codes = rq.encode(tokens[:, :c], ctx_pad)
     mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
     obs = tokens[:, c, lay.obs] * std + mean
-    seen = run.norm.unnormalize(tokens[:, :c, lay.seen], lay.seen.start, lay.seen.stop)
+    seen = data.seen_features(lay, run.norm.unnormalize(tokens[:, :c]), rewards[:, :c])
     if own_seen:
-        seen = rq.decode(codes, ctx_pad, obs)[0][..., lay.seen]
+        x = rq.decode(codes, ctx_pad, obs)[0]  # as prior.LatentModel.node estimates them
+        seen = data.seen_features(lay, x, data.spread_return(x[..., lay.GL], lay.L, run.cfg.gamma))
     return pr.context_state(obs, codes, ctx_pad, seen)[0]
 
 
@@ -163,13 +165,18 @@ def mlp_r2(x: np.ndarray, y: np.ndarray, epochs: int, per_target: bool = False, 
 @torch.no_grad()
 def sensitivity(run: config.Run, ch, field: slice, shift: float) -> dict:
     """KL(base || shifted) of the depth-1 distribution and the share of changed greedy
-    depth-1 codes when the context tokens' ``field`` moves by ``shift`` (normalized)."""
-    c, pr = run.cfg.context_len, run.model.prior
-    moved = ch.tokens.clone()
+    depth-1 codes when the context tokens' ``field`` moves by ``shift`` (normalized; a shift
+    of G^(L) moves each of the token's per-step rewards by its equal share too)."""
+    c, pr, lay = run.cfg.context_len, run.model.prior, run.cfg.rqvae.layout
+    moved, rewards = ch.tokens.clone(), ch.rewards.clone()
     real = ~ch.pad[:, :c]
     moved[:, :c, field] += shift * real.unsqueeze(-1)
-    base = torch.log_softmax(pr.head_logits(prior_state(run, ch.tokens, ch.pad), None, 0), -1)
-    new = torch.log_softmax(pr.head_logits(prior_state(run, moved, ch.pad), None, 0), -1)
+    if field.start == lay.GL:
+        by = torch.tensor(shift * run.norm.std[lay.GL]) * real
+        rewards[:, :c] += data.spread_return(by, lay.L, run.cfg.gamma)
+    state = lambda tok, rew: prior_state(run, tok, ch.pad, rew)
+    base = torch.log_softmax(pr.head_logits(state(ch.tokens, ch.rewards), None, 0), -1)
+    new = torch.log_softmax(pr.head_logits(state(moved, rewards), None, 0), -1)
     kl = (base.exp() * (base - new)).sum(-1)
     changed = base.argmax(-1) != new.argmax(-1)
     return {"kl": float(kl.mean()), "greedy_changed": float(changed.float().mean())}
@@ -186,14 +193,14 @@ def main(args: ProbeConfig) -> dict:
     # current token's action or G^(L): the data's own answer)
     raw = np.c_[ch.tokens[:, :c].flatten(1).numpy(), ch.tokens[:, c, lay.obs].numpy()]
     states = {
-        "full context": prior_state(run, ch.tokens, ch.pad).numpy(),
-        "context blanked": prior_state(run, ch.tokens, ch.pad, blank=True).numpy(),
+        "full context": prior_state(run, ch.tokens, ch.pad, ch.rewards).numpy(),
+        "context blanked": prior_state(run, ch.tokens, ch.pad, ch.rewards, blank=True).numpy(),
         "the raw inputs (context tokens + current observation), no model": raw,
         "the current observation alone, no model": ch.tokens[:, c, lay.obs].numpy(),
     }
     if run.model.prior.cfg.reads_seen:
-        own = prior_state(run, ch.tokens, ch.pad, own_seen=True).numpy()
-        states = {"full context, G^(L) and o as its codes reconstruct them": own, **states}
+        own = prior_state(run, ch.tokens, ch.pad, ch.rewards, own_seen=True).numpy()
+        states = {"full context, G^(L), o and r as its codes reconstruct them": own, **states}
     per = {k: ridge_r2(x, target, args.ridge, per_target=True) for k, x in states.items()}
     if args.mlp_epochs:
         per.update({f"{k} (MLP read-out)": mlp_r2(x, target, args.mlp_epochs, per_target=True)

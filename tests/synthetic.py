@@ -86,8 +86,9 @@ def falling_episodes(n=150, T=40, p_fall=0.08, seed=0):
 
 
 def reward_goal_episodes(
-    n=400, T=6, switch=4, obs_dim=6, bonus=20.0, p_bonus=0.3, seed=0, sign_in_obs=False
-):
+    n=400, T=6, switch=4, obs_dim=6, bonus=20.0, p_bonus=0.3, seed=0, sign_in_obs=False,
+    bonus_spread=0.0,
+):  # fmt: skip
     """A hidden goal ``g = +-1`` per episode that only the rewards reveal before it matters.
     Until step ``switch`` the actions are uniform noise, whatever g; from then on they are
     ``0.7 g``. A reward is ``0.3 g``, or on a random ``p_bonus`` of the steps a bonus of
@@ -99,7 +100,11 @@ def reward_goal_episodes(
     ``sign_in_obs``: a reward is ``0.3 g s`` with a second hidden sign ``s = +-1`` per
     episode that observation column 1 shows before the switch only (0 from then on), as
     pen's reward is a product of the hidden goal and the pen's visible orientation: the
-    rewards tell g only read against the context's observations, not the current one."""
+    rewards tell g only read against the context's observations, not the current one.
+
+    ``bonus_spread``: each bonus drawn uniformly from ``bonus +- bonus_spread``, so that a sum
+    of rewards that holds a bonus (a token's G^(L)) says next to nothing about g, while each
+    bonus-free step's own reward still says it exactly."""
     rng = np.random.default_rng(seed)
     eps, bonus_steps = [], []
     for _ in range(n):
@@ -112,7 +117,7 @@ def reward_goal_episodes(
         a = rng.uniform(-1, 1, (T, 2))
         a[switch:] = 0.7 * g + rng.normal(0, 0.05, (T - switch, 2))
         b = rng.random(T) < p_bonus
-        r = np.where(b, bonus, 0.3 * g * sign)
+        r = np.where(b, bonus + rng.uniform(-bonus_spread, bonus_spread, T), 0.3 * g * sign)
         trunc = np.zeros(T, bool)
         trunc[-1] = True
         eps.append(data.Episode(o.astype(np.float32), a.astype(np.float32), r.astype(np.float32),

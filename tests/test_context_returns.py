@@ -2,7 +2,9 @@
 goal shows only in the rewards, and only in small rewards beside large uninformative bonuses
 (pen's case), a prior that reads the context's G^(L) (``context_returns``) picks the
 macro-action of the goal the rewards reveal; the paper's prior, which sees the context only
-through its codes, plays a coin flip."""
+through its codes, plays a coin flip. Where every token's G^(L) holds a bonus of random size
+and only single steps are bonus-free, only a prior that reads the per-step rewards
+(``context_rewards``) hears the goal."""
 
 import dataclasses
 import shutil
@@ -25,23 +27,27 @@ def greedy_sign(run: config.Run, episodes) -> np.ndarray:
     model, c = run.model, run.cfg.context_len
     s = data.ChunkSampler(episodes, run.cfg.macro_len, c, run.cfg.gamma, run.norm)
     ch = s.chunk_at(np.arange(len(episodes)), np.full(len(episodes), SWITCH))
-    sl = run.cfg.rqvae.layout.seen
-    seen = run.norm.unnormalize(ch.tokens[:, :c, sl], sl.start, sl.stop)
+    lay = run.cfg.rqvae.layout
+    seen = data.seen_features(lay, run.norm.unnormalize(ch.tokens[:, :c]), ch.rewards[:, :c])
     codes = model.rq.encode(ch.tokens[:, :c], ch.pad[:, :c])
     obs = torch.as_tensor(np.stack([e.observations[SWITCH] for e in episodes]))
     node = model.node(obs, codes, ch.pad[:, :c], seen)
     return np.sign(model.macro_action(node, model.greedy(node))[:, 0, 0].numpy())
 
 
-def follows_the_rewards(run_dir, sign_in_obs: bool = False) -> tuple[float, float]:
+def follows_the_rewards(run_dir, sign_in_obs: bool = False, **kw) -> tuple[float, float]:
     """Share of held-out episodes whose greedy action has the sign of the goal the context's
     rewards say: as recorded, and with the goal-bearing rewards negated (the same actions,
     observations and bonuses) -- or with ``sign_in_obs`` the context's observed sign negated
-    (the same rewards) -- over the contexts where some token has no bonus at all."""
+    (the same rewards) -- over the contexts where some token has no bonus at all (with
+    ``bonus_spread`` in ``kw``: where every token holds a bonus but some step has none)."""
     run = config.load_run(run_dir)
-    eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3, sign_in_obs=sign_in_obs)
+    eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3, sign_in_obs=sign_in_obs, **kw)
     L = run.cfg.macro_len
-    clean = np.array([not b[:SWITCH].reshape(-1, L).any(1).all() for b in bonus])
+    per_token = [b[:SWITCH].reshape(-1, L).any(1) for b in bonus]
+    clean = np.array([not t.all() for t in per_token])
+    if kw.get("bonus_spread"):
+        clean = np.array([t.all() and not b[:SWITCH].all() for t, b in zip(per_token, bonus)])
     flip_obs = lambda e: e.observations * np.array([1.0, -1.0, 1.0], np.float32)
     flipped = [
         dataclasses.replace(e, observations=flip_obs(e))
@@ -105,5 +111,24 @@ def test_the_prior_reads_the_reward_against_the_contexts_observations(tmp_path):
     both = retrain_prior(cfg, rewards_only, "both", episodes, context_obs=True)
     with_it = follows_the_rewards(both, sign_in_obs=True)
     without = follows_the_rewards(rewards_only, sign_in_obs=True)
+    assert min(with_it) > 0.85, with_it
+    assert max(abs(x - 0.5) for x in without) < 0.1, without
+
+
+def test_the_prior_hears_per_step_rewards_only_with_context_rewards(tmp_path):
+    """(Reading one bonus-free step among bonuses is a rule, not a lookup: at 400 episodes /
+    700 prior steps the tiny prior reached 0.58, at 400 / 2000 0.81-0.83, at 2000 / 1500
+    0.98-1.0; the G^(L) prior 0.47-0.54 at each.)"""
+    kw = dict(bonus_spread=10.0, p_bonus=0.5)
+    episodes, _ = reward_goal_episodes(n=2000, obs_dim=3, **kw)
+    base = tiny_config(tmp_path)
+    cfg = dataclasses.replace(
+        base,
+        prior=dataclasses.replace(base.prior, context_returns=True),
+        stage2=dataclasses.replace(base.stage2, steps=1500),
+    )
+    sums = train.fit(cfg, episodes)
+    steps = retrain_prior(cfg, sums, "steps", episodes, context_rewards=True)
+    with_it, without = follows_the_rewards(steps, **kw), follows_the_rewards(sums, **kw)
     assert min(with_it) > 0.85, with_it
     assert max(abs(x - 0.5) for x in without) < 0.1, without

@@ -84,19 +84,20 @@ def test_node_counts_and_keeping():
     assert (tree.parent[:, tree.level == 2] >= 1).all()
 
 
-@pytest.mark.parametrize("value", ["full", "blind"])
-def test_the_context_slides_inside_the_tree(value):
+@pytest.mark.parametrize("value, rewards", [("full", True), ("blind", True), ("full", False)])
+def test_the_context_slides_inside_the_tree(value, rewards):
     """A child's context is its parent's shifted by one plus the edge's stack (and its pad
-    and the context's [G^(L), o] shifted likewise, the edge's decoded G^(L) and the parent's
-    observation appended): (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the
-    tree")."""
+    and the context's [G^(L), o, r_1..r_L] shifted likewise, the edge's decoded G^(L), the
+    parent's observation and L equal rewards with that G^(L) appended): (o', ctx[1:] + [k])
+    (DESIGN.md "The context slides inside the tree")."""
     model = Fake(np.random.default_rng(0).normal(size=997))
-    R, c = 2, 3
+    R, c, L = 2, 3, 3
+    F = 3 + L * rewards  # [G^(L), o, r_1..r_L] with a 2-dim observation (or [G^(L), o])
     ctx = torch.randint(0, 50, (R, c, 1))
     pad = torch.tensor([[True, True, False], [False, False, False]])
-    seen = torch.randn(R, c, 3)  # [G^(L), o] with a 2-dim observation
+    seen = torch.randn(R, c, F)
     obs = torch.randn(R, 2)
-    tree = mcts.build_tree(model, obs, ctx, pad, cfg(value=value), gens([0, 1]), seen)
+    tree = mcts.build_tree(model, obs, ctx, pad, cfg(value=value, macro_len=L), gens([0, 1]), seen)
     assert len(model.nodes) == 3  # H = 3 levels: the root, then its children, grandchildren
     assert torch.equal(model.nodes[0][2], seen)
     for h in (1, 2):  # the nodes of level h + 1 are the kept children of level h
@@ -112,14 +113,18 @@ def test_the_context_slides_inside_the_tree(value):
         assert torch.equal(child_ctx[:, :, -1], edges)
         assert torch.equal(child_pad[:, :, :-1], p_pad[:, :, 1:]) and not child_pad[..., -1].any()
         per_child = lambda x: x.reshape(R, W, 1, *x.shape[1:]).expand(-1, -1, K, *x.shape[1:])
-        p_seen = per_child(parent_seen).reshape(R, -1, c, 3)
-        child_seen = child_seen.reshape(R, -1, c, 3)
+        p_seen = per_child(parent_seen).reshape(R, -1, c, F)
+        child_seen = child_seen.reshape(R, -1, c, F)
         assert torch.equal(child_seen[:, :, :-1], p_seen[:, :, 1:])
         ok = tree.valid[:, tree.level == h]
         edge_gl = model._v(edges[..., 0])  # the edge's own decoded G^(L) (blind: not shuffled)
         assert torch.allclose(child_seen[:, :, -1, 0][ok], edge_gl[ok])
         # the edge was played from its parent node's observation
-        assert torch.equal(child_seen[:, :, -1, 1:], per_child(parent_obs).reshape(R, -1, 2))
+        assert torch.equal(child_seen[:, :, -1, 1:3], per_child(parent_obs).reshape(R, -1, 2))
+        if rewards:  # r (1 + gamma + gamma^2) = G^(L), the same r at each step
+            r = child_seen[:, :, -1, 3:]
+            assert torch.allclose(r, r[..., :1].expand_as(r))
+            assert torch.allclose(r[..., 0][ok] * (1 + 0.99 + 0.99**2), edge_gl[ok])
 
 
 def test_duplicates_merged_before_keeping():

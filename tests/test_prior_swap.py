@@ -21,8 +21,8 @@ import train
 class MLPPrior(prior.Prior):
     """h_t = MLP([e_{t-c}, ..., e_{t-1}, obs]): no attention, a fixed window of c stacks."""
 
-    def __init__(self, cfg: prior.PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0)):
-        super().__init__(cfg, obs_mean, obs_std, gl_stats)
+    def __init__(self, cfg: prior.PriorConfig, *stats):  # the normalizations, as Prior's
+        super().__init__(cfg, *stats)
         del self.trunk
         w, c = cfg.width, cfg.context_len
         self.mlp = nn.Sequential(nn.Linear((c + 1) * w, 2 * w), nn.GELU(), nn.Linear(2 * w, w))

@@ -361,9 +361,11 @@ def test_the_agent_builds_its_context_as_training_chunks_do():
             atol=1e-5,
             rtol=1e-5,
         )
-        sl = data.TokenLayout(11, 3, L).seen
-        want = sampler.normalizer.unnormalize(ch.tokens[:, :c, sl].numpy(), sl.start, sl.stop)
+        raw = sampler.normalizer.unnormalize(ch.tokens[:, :c].numpy())
+        want = data.seen_features(data.TokenLayout(11, 3, L), raw, ch.rewards[:, :c].numpy())
         np.testing.assert_allclose(seen, np.where(pad[..., None], 0.0, want), atol=1e-4)
+        r = seen[..., -L:]  # the per-step rewards: the episode's own, and their G^(L)
+        np.testing.assert_allclose(r @ g ** np.arange(L), seen[..., 0], atol=1e-4)
         assert pad.sum() == c - min(c, t // L)  # a context token needs a whole macro step
 
 
