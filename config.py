@@ -152,7 +152,7 @@ class TrainConfig:
     """Train both stages under bf16 autocast (matmuls and attention in bf16; fp32 weights,
     optimizer, losses and code assignment); validation, stage 2's codes and planning stay
     fp32. Fast on a CPU with bf16 units (AMX / AVX512-BF16) and on GPUs (docs/benchmarks.md);
-    --no-bf16 on a CPU without them, where bf16 is emulated and slower."""
+    a CPU without them trains in fp32 whatever this says (emulated bf16 is 13-26x slower)."""
     compile: bool = True
     """torch.compile each training step's losses (the same math, fused; seconds of
     compiling per stage; off under torchrun and in the tiny preset; docs/benchmarks.md)."""

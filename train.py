@@ -380,8 +380,11 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     val_sampler = data.ChunkSampler(val_eps or train_eps, L, c, g, norm, cfg.absorbing)
     val_chunk = val_sampler.sample(2048, np.random.default_rng(12345))
     st = data.dataset_stats(episodes)
-    if ranks.main and cfg.bf16 and device == "cpu" and not cpu_has_bf16():
-        print("warning: this CPU has no bf16 units (AMX / AVX512-BF16): --no-bf16 trains faster")
+    if cfg.bf16 and device == "cpu" and not cpu_has_bf16():  # (config.json records fp32)
+        cfg = dataclasses.replace(cfg, bf16=False)
+        if ranks.main:
+            print("note: this CPU has no bf16 units (AMX / AVX512-BF16), so bf16 would be "
+                  "emulated, 13-26x slower than fp32 here: training in fp32")  # fmt: skip
     if ranks.main:
         print(
             f"{cfg.env} {cfg.dataset}: {st['episodes']} episodes, {st['transitions']} steps "

@@ -48,6 +48,15 @@ def test_pipeline_trains_plans_and_reports(tiny_data, tmp_path):
     assert list(run.glob("events.out.tfevents*"))  # TensorBoard logs
 
 
+def test_a_cpu_without_bf16_units_trains_in_fp32(tiny_data, tmp_path, monkeypatch, capsys):
+    """Emulated bf16 is 13-26x slower than fp32 (docs/benchmarks.md): the default --bf16
+    falls back to fp32 there, says so, and config.json records what was trained."""
+    monkeypatch.setattr(train, "cpu_has_bf16", lambda: False)
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval", "--bf16")))[0]
+    assert "training in fp32" in capsys.readouterr().out
+    assert json.loads((run / "config.json").read_text())["bf16"] is False
+
+
 @pytest.mark.parametrize("precision", ["--no-bf16", "--bf16"])
 def test_seeded_runs_are_reproducible(tiny_data, tmp_path, precision):
     a = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--skip-eval", precision)))
