@@ -15,7 +15,7 @@ in-context planner has nothing to infer that the current observation does not sa
 Shapes: ``k`` history steps, ``R`` episodes, ``o`` / ``a`` observation / action sizes;
 features ``o + k (o + a + 1)``.
 
-Writes ``<run>/eval/history_clone[_no_rewards][_block<n>][_set<s>]/results.{json,md}``.
+Writes ``<run>/eval/history_clone[_no_rewards][_block<n>][_obs<n>][_set<s>]/results.{json,md}``.
 """
 
 import dataclasses
@@ -50,6 +50,11 @@ class HistoryConfig:
     """The past rewards as sums over blocks of this many steps, counted back from the current
     step (3 = L: what the context tokens' G^(L) give the prior; 1: each step's own reward), to
     tell whether per-step rewards carry what their macro-step sums do not."""
+    obs_block: int = 1
+    """Keep the past observations only at the starts of blocks of this many steps counted
+    back from the current step (t-3, t-6, ..: with 3 = L, a context token's first
+    observation, what ``--prior.context-obs`` gives the prior; 1: every step's), to tell
+    whether the per-step rewards need the per-step observations beside them."""
     eval_seed: int = 0
     steps: int = evaluate.BC_STEPS
     threads: int = 1
@@ -69,11 +74,14 @@ def block_sums(rew: np.ndarray, t, k: int, block: int) -> np.ndarray:
     return out
 
 
-def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int, block: int = 1):
+def stack_history(
+    obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int, block: int = 1, obs_block=1
+):
     """Features at step t of R episodes with logs obs ``(R, T+1, o)``, act ``(R, T, a)``, rew
     ``(R, T)`` -> ``(R, o + k (o + a + 1))`` (or ``(R, n, ...)`` for steps t ``(n,)``): o_t,
     then (o, a, r) of steps t-1 .. t-k, zero before the start; with ``block`` > 1 each r is
-    its block's sum (``block_sums``)."""
+    its block's sum (``block_sums``); with ``obs_block`` > 1 the o of step t-j is zero unless
+    ``obs_block`` divides j."""
     front = lambda x: np.concatenate([np.zeros((x.shape[0], k, *x.shape[2:]), x.dtype), x], 1)
     O, A, Rw = front(obs), front(act), front(rew[..., None])
     back = range(1, k + 1)
@@ -81,21 +89,25 @@ def stack_history(obs: np.ndarray, act: np.ndarray, rew: np.ndarray, t, k: int, 
         r = [x[..., None] for x in block_sums(Rw[..., 0], t, k, block)]
     else:
         r = [Rw[:, t + k - j] for j in back]
-    past = [np.concatenate([O[:, t + k - j], A[:, t + k - j], rj], -1) for j, rj in zip(back, r)]
+    o = lambda j: O[:, t + k - j] * (j % obs_block == 0)
+    past = [np.concatenate([o(j), A[:, t + k - j], rj], -1) for j, rj in zip(back, r)]
     return np.concatenate([obs[:, t], *past], -1).astype(np.float32)
 
 
-def history_episodes(episodes: list[data.Episode], k: int, block: int = 1) -> list[data.Episode]:
+def history_episodes(
+    episodes: list[data.Episode], k: int, block: int = 1, obs_block: int = 1
+) -> list[data.Episode]:
     """Episodes whose observations are the ``stack_history`` features at every step
     (``fit_clone``'s input)."""
     steps = lambda e: np.arange(len(e.observations))
     return [dataclasses.replace(e, observations=stack_history(
-                e.observations[None], e.actions[None], e.rewards[None], steps(e), k, block)[0])
+                e.observations[None], e.actions[None], e.rewards[None], steps(e), k, block,
+                obs_block)[0])
             for e in episodes]  # fmt: skip
 
 
 @torch.no_grad()
-def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True, block: int = 1):
+def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True, block=1, obs_block=1):
     """The clone's mean action every step on the episodes ``seeds`` -> returns ``(R,)``
     (``rewards`` False: the clone's history holds zeros for the rewards)."""
     T = envs.get_spec(name).max_steps
@@ -104,7 +116,7 @@ def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True, blo
     every = np.arange(len(seeds))
     for t in range(T):
         rew = hist.rew if rewards else np.zeros_like(hist.rew)
-        x = stack_history(hist.obs, hist.act, rew, t, k, block)
+        x = stack_history(hist.obs, hist.act, rew, t, k, block, obs_block)
         hist.step(batch, every, np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0), t)
         if batch.done.all():
             break
@@ -117,8 +129,9 @@ def main(args: HistoryConfig) -> dict:
     cfg = config.load_config(args.checkpoint)
     if cfg.env not in envs.ADROIT:
         raise ValueError(f"{cfg.env}: this diagnostic is for the Adroit POMDP runs")
-    if args.reward_block < 1:
-        raise ValueError(f"--reward-block {args.reward_block}: give a block of 1 step or more")
+    for flag, n in (("--reward-block", args.reward_block), ("--obs-block", args.obs_block)):
+        if n < 1:
+            raise ValueError(f"{flag} {n}: give a block of 1 step or more")
     train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
     seeds = evaluate.episode_seeds(args.eval_seed, args.episodes)
     scores = {}
@@ -126,10 +139,12 @@ def main(args: HistoryConfig) -> dict:
         train_eps = [dataclasses.replace(e, rewards=np.zeros_like(e.rewards)) for e in train_eps]
     name = f"history {args.history}" + ("" if args.rewards else ", no rewards")
     name += f", rewards summed over {args.reward_block} steps" if args.reward_block > 1 else ""
+    name += f", observations every {args.obs_block} steps" if args.obs_block > 1 else ""
     for label, k in (("memoryless", 0), (name, args.history)):
-        block = args.reward_block if k else 1
-        pi = collect.fit_clone(history_episodes(train_eps, k, block), args.steps, cfg.seed).eval()
-        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards, block)
+        block, ob = (args.reward_block, args.obs_block) if k else (1, 1)
+        x = history_episodes(train_eps, k, block, ob)
+        pi = collect.fit_clone(x, args.steps, cfg.seed).eval()
+        returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards, block, ob)
         scores[label] = envs.normalized_score(cfg.env, returns)
         print(f"[{label}] mean normalized score {scores[label].mean():.1f}")
     (a, x), (b, y) = scores.items()
@@ -144,10 +159,11 @@ def main(args: HistoryConfig) -> dict:
     print(text)
     tag = ("" if args.rewards else "_no_rewards") + (
         f"_block{args.reward_block}" if args.reward_block > 1 else "") + (
+        f"_obs{args.obs_block}" if args.obs_block > 1 else "") + (
         f"_set{args.eval_seed}" if args.eval_seed else "")  # fmt: skip
     out = Path(args.checkpoint) / "eval" / ("history_clone" + tag)
     res = {"seeds": seeds, "history": args.history, "steps": args.steps, "rewards": args.rewards,
-           "reward_block": args.reward_block,
+           "reward_block": args.reward_block, "obs_block": args.obs_block,
            "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
     data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
     data.atomic_write_text(out / "results.md", text)

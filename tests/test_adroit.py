@@ -160,6 +160,12 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     np.testing.assert_allclose(past_r(summed), block, rtol=1e-5)
     assert np.array_equal(np.delete(summed, np.s_[45 + width - 1 :: width], 1),
                           np.delete(per_step, np.s_[45 + width - 1 :: width], 1))  # fmt: skip
+    # --obs-block: the past observations only at the block starts t-3, t-6, ..
+    sparse = hc.history_episodes([e], 4, obs_block=3)[0].observations
+    past_o = lambda x: x[t, 45:].reshape(4, width)[:, :45]
+    np.testing.assert_allclose(past_o(sparse)[2], o[0, t - 3], rtol=1e-6)
+    assert (past_o(sparse)[[0, 1, 3]] == 0).all() and (past_o(per_step)[[0, 1, 3]] != 0).any()
+    np.testing.assert_array_equal(past_r(sparse), past_r(per_step))
 
 
 def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp_path, monkeypatch):
