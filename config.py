@@ -152,7 +152,8 @@ class TrainConfig:
     """Train both stages under bf16 autocast (matmuls and attention in bf16; fp32 weights,
     optimizer, losses and code assignment); validation, stage 2's codes and planning stay
     fp32. Fast on a CPU with bf16 units (AMX / AVX512-BF16) and on GPUs (docs/benchmarks.md);
-    a CPU without them trains in fp32 whatever this says (emulated bf16 is 13-26x slower)."""
+    the presets turn it on only there (``native_bf16``): a CPU without them emulates bf16,
+    13-26x slower than fp32."""
     compile: bool = True
     """torch.compile each training step's losses (the same math, fused; seconds of
     compiling per stage; off under torchrun and in the tiny preset; docs/benchmarks.md)."""
@@ -204,6 +205,17 @@ ADROIT_EPISODES = 50
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
 
 
+def cpu_has_bf16() -> bool:
+    """Native bf16 matmuls on this CPU (torch's own probe; True if torch cannot tell)."""
+    probe = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
+    return probe is None or bool(probe())
+
+
+def native_bf16(device: str = "auto") -> bool:
+    """Whether bf16 autocast is native on ``device``: a GPU, or a CPU with bf16 units."""
+    return device_of(device) != "cpu" or cpu_has_bf16()
+
+
 def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainConfig:
     """The defaults a preset stands for (CLI flags then override any field). ``dataset``
     defaults to ``medium`` (MuJoCo) / ``expert`` (Adroit); on Adroit it picks the depth."""
@@ -227,6 +239,7 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         eval=EvalSettings(**p.get("eval", {})),
         **{k: v for k, v in p.items() if k not in ("stage1", "stage2", "eval")},
     )
+    cfg.bf16 = native_bf16(cfg.device)  # (docs/benchmarks.md: emulated bf16 is far slower)
     if adroit and preset != "tiny":
         # the paper's Adroit planner (J = 4 completions, kappa 10 %, T = 1) over a D = 2 / 3
         # stack, so that completions differ and kappa keeps several root children

@@ -336,12 +336,6 @@ def train_one(cfg: TrainConfig, ranks: Ranks | None = None, device=None) -> Path
     return fit(cfg, config.load_episodes(cfg), ranks, device)
 
 
-def cpu_has_bf16() -> bool:
-    """Native bf16 matmuls on this CPU (torch's own probe; True if torch cannot tell)."""
-    probe = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
-    return probe is None or bool(probe())
-
-
 def compiled(fn, what: str):
     """``torch.compile(fn)`` for the training steps; with gradients off (validation, encoding)
     ``fn`` itself runs. If the first compiled call fails (e.g. no C++ compiler), a warning
@@ -380,15 +374,14 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     val_sampler = data.ChunkSampler(val_eps or train_eps, L, c, g, norm, cfg.absorbing)
     val_chunk = val_sampler.sample(2048, np.random.default_rng(12345))
     st = data.dataset_stats(episodes)
-    if cfg.bf16 and device == "cpu" and not cpu_has_bf16():  # (config.json records fp32)
-        cfg = dataclasses.replace(cfg, bf16=False)
-        if ranks.main:
-            print("note: this CPU has no bf16 units (AMX / AVX512-BF16), so bf16 would be "
-                  "emulated, 13-26x slower than fp32 here: training in fp32")  # fmt: skip
+    if ranks.main and cfg.bf16 and device == "cpu" and not config.cpu_has_bf16():
+        print("warning: bf16 on a CPU without bf16 units (AMX / AVX512-BF16) is emulated, "
+              "13-26x slower than fp32 (the default on this CPU: --no-bf16)")  # fmt: skip
     if ranks.main:
         print(
             f"{cfg.env} {cfg.dataset}: {st['episodes']} episodes, {st['transitions']} steps "
-            f"({len(train_eps)} train / {len(val_eps)} val episodes), device {device}"
+            f"({len(train_eps)} train / {len(val_eps)} val episodes), device {device}, "
+            + ("bf16 autocast" if cfg.bf16 else "fp32")
             + (f", {ranks.world} processes (batch size per process)" if ranks.world > 1 else "")
         )
     name = f"{cfg.env}__{cfg.exp_name}__{cfg.seed}__{int(time.time())}"

@@ -77,8 +77,8 @@ def changes(cfg: config.TrainConfig) -> str:
         new = dataclasses.asdict(getattr(cfg, section))
         old = dataclasses.asdict(getattr(base, section))
         diff += [f"{section}.{k} {v}" for k, v in new.items() if old.get(k) != v]
-    if not cfg.bf16 and base.bf16:  # the precision is a model field too (runs before it: fp32)
-        diff.append("fp32")
+    if cfg.bf16 != base.bf16:  # the precision is a model field too (the default: native_bf16)
+        diff.append("bf16" if cfg.bf16 else "fp32")
     return ", ".join(diff) or f"{cfg.preset} preset"
 
 

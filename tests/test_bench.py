@@ -188,13 +188,15 @@ def test_tables_with_several_seeds_report_the_spread_across_seeds(tmp_path):
 def test_compute_curve_pairs_each_run_and_names_its_changes(tiny_run, tmp_path):
     cc = bench("compute_curve")
     d = tiny_run.parents[1]
+    native = config.load_config(tiny_run).bf16  # the preset's precision on this CPU
     args = ["--env", "hopper", "--preset", "tiny", "--data-dir", str(d / "data"),
             "--run-dir", str(d / "runs"), "--skip-eval", "--stage1.steps", "20",
-            "--no-bf16"]  # fmt: skip
+            "--no-bf16" if native else "--bf16"]  # fmt: skip
     other = train.main(train.parse(args))[0]
     points = cc.main(cc.CurveConfig((str(tiny_run), str(other)), episodes=1, max_steps=9,
                                     out=str(tmp_path), data_dir=str(d / "data")))  # fmt: skip
-    assert [p["changes"] for p in points] == ["tiny preset", "stage1.steps 20, fp32"]
+    precision = "fp32" if native else "bf16"
+    assert [p["changes"] for p in points] == ["tiny preset", f"stage1.steps 20, {precision}"]
     for p in points:
         assert p["episodes"] == 6 and min(p["minutes"].values()) > 0  # six regimes, one each
         assert math.isclose(p["I-TAP - H = 0"][0], p["I-TAP"][0] - p["H = 0"][0], abs_tol=1e-9)

@@ -48,13 +48,20 @@ def test_pipeline_trains_plans_and_reports(tiny_data, tmp_path):
     assert list(run.glob("events.out.tfevents*"))  # TensorBoard logs
 
 
-def test_a_cpu_without_bf16_units_trains_in_fp32(tiny_data, tmp_path, monkeypatch, capsys):
-    """Emulated bf16 is 13-26x slower than fp32 (docs/benchmarks.md): the default --bf16
-    falls back to fp32 there, says so, and config.json records what was trained."""
-    monkeypatch.setattr(train, "cpu_has_bf16", lambda: False)
-    run = train.main(train.parse(tiny_args(tiny_data, tmp_path, "--skip-eval", "--bf16")))[0]
-    assert "training in fp32" in capsys.readouterr().out
-    assert json.loads((run / "config.json").read_text())["bf16"] is False
+@pytest.mark.parametrize("units", [False, True])
+def test_the_default_precision_is_bf16_only_where_it_is_native(tiny_data, tmp_path, monkeypatch,
+                                                              capsys, units):  # fmt: skip
+    """Emulated bf16 is 13-26x slower than fp32 (docs/benchmarks.md): on a CPU without bf16
+    units the default is fp32 (config.json records it); --bf16 there trains in bf16 and
+    warns."""
+    monkeypatch.setattr(config, "cpu_has_bf16", lambda: units)
+    run = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--skip-eval")))[0]
+    assert json.loads((run / "config.json").read_text())["bf16"] is units
+    assert "emulated" not in capsys.readouterr().out
+    assert train.parse(tiny_args(tiny_data, tmp_path / "b", "--bf16")).bf16
+    if not units:
+        train.main(train.parse(tiny_args(tiny_data, tmp_path / "b", "--skip-eval", "--bf16")))
+        assert "emulated" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("precision", ["--no-bf16", "--bf16"])
