@@ -48,7 +48,8 @@ class ThroughputConfig:
     compile: bool = True
     """torch.compile the losses (``train.py``'s default; ``--no-compile``: eager)."""
     bf16: bool = True
-    """Train under bf16 autocast (``train.py``'s default; ``--no-bf16``: fp32)."""
+    """Train under bf16 autocast (``train.py``'s default where bf16 is native,
+    ``config.native_bf16``; ``--no-bf16``: fp32)."""
     repo: str = ""
     """Measure the code of this checkout instead (e.g. a worktree of an older commit)."""
     out: str = "bench/results/train_throughput.json"
