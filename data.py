@@ -64,11 +64,6 @@ class TokenLayout:
         return slice(GL_IDX, OBS_START + self.obs_dim)
 
     @property
-    def seen_size(self) -> int:
-        """``1 + obs_dim + L``: the features of ``seen_features``, ``[G^(L), o, r_1..r_L]``."""
-        return 1 + self.obs_dim + self.L
-
-    @property
     def act(self) -> slice:
         """The macro-action ``m``: L actions, flattened."""
         return slice(OBS_START + self.obs_dim, self.size)

@@ -74,6 +74,22 @@ def tiny_config(tmp_path) -> config.TrainConfig:
     )
 
 
+def with_returns(tmp_path, prior_steps: int) -> config.TrainConfig:
+    """The tiny config with ``context_returns`` on and ``prior_steps`` stage-2 steps."""
+    base = tiny_config(tmp_path)
+    return dataclasses.replace(
+        base,
+        prior=dataclasses.replace(base.prior, context_returns=True),
+        stage2=dataclasses.replace(base.stage2, steps=prior_steps),
+    )
+
+
+def assert_follows_only_with(with_it, without):
+    """The shares of ``follows_the_rewards``: the goal with the option, a coin flip without."""
+    assert min(with_it) > 0.85, with_it
+    assert max(abs(x - 0.5) for x in without) < 0.1, without
+
+
 def retrain_prior(cfg, run, name, episodes, **flags):
     """Stage 2 again on the same stage 1 (copied), with ``flags`` set in the prior's config."""
     out = Path(cfg.run_dir) / name
@@ -88,9 +104,7 @@ def test_the_prior_hears_the_reward_only_with_context_returns(tmp_path):
     cfg = tiny_config(tmp_path)
     plain = train.fit(cfg, episodes)
     hears = retrain_prior(cfg, plain, "hears", episodes, context_returns=True)
-    with_it, without = follows_the_rewards(hears), follows_the_rewards(plain)
-    assert min(with_it) > 0.85, with_it
-    assert max(abs(x - 0.5) for x in without) < 0.1, without
+    assert_follows_only_with(follows_the_rewards(hears), follows_the_rewards(plain))
 
 
 def test_the_prior_reads_the_reward_against_the_contexts_observations(tmp_path):
@@ -101,18 +115,11 @@ def test_the_prior_reads_the_reward_against_the_contexts_observations(tmp_path):
     episodes instead; at 3000 / 3000 it found the rule on each of 3 seeds tried, 1.0 vs
     0.47-0.53.)"""
     episodes, _ = reward_goal_episodes(n=3000, obs_dim=3, sign_in_obs=True)
-    base = tiny_config(tmp_path)
-    cfg = dataclasses.replace(
-        base,
-        prior=dataclasses.replace(base.prior, context_returns=True),
-        stage2=dataclasses.replace(base.stage2, steps=3000),
-    )
+    cfg = with_returns(tmp_path, 3000)
     rewards_only = train.fit(cfg, episodes)
     both = retrain_prior(cfg, rewards_only, "both", episodes, context_obs=True)
     with_it = follows_the_rewards(both, sign_in_obs=True)
-    without = follows_the_rewards(rewards_only, sign_in_obs=True)
-    assert min(with_it) > 0.85, with_it
-    assert max(abs(x - 0.5) for x in without) < 0.1, without
+    assert_follows_only_with(with_it, follows_the_rewards(rewards_only, sign_in_obs=True))
 
 
 def test_the_prior_hears_per_step_rewards_only_with_context_rewards(tmp_path):
@@ -121,14 +128,7 @@ def test_the_prior_hears_per_step_rewards_only_with_context_rewards(tmp_path):
     0.98-1.0; the G^(L) prior 0.47-0.54 at each.)"""
     kw = dict(bonus_spread=10.0, p_bonus=0.5)
     episodes, _ = reward_goal_episodes(n=2000, obs_dim=3, **kw)
-    base = tiny_config(tmp_path)
-    cfg = dataclasses.replace(
-        base,
-        prior=dataclasses.replace(base.prior, context_returns=True),
-        stage2=dataclasses.replace(base.stage2, steps=1500),
-    )
+    cfg = with_returns(tmp_path, 1500)
     sums = train.fit(cfg, episodes)
     steps = retrain_prior(cfg, sums, "steps", episodes, context_rewards=True)
-    with_it, without = follows_the_rewards(steps, **kw), follows_the_rewards(sums, **kw)
-    assert min(with_it) > 0.85, with_it
-    assert max(abs(x - 0.5) for x in without) < 0.1, without
+    assert_follows_only_with(follows_the_rewards(steps, **kw), follows_the_rewards(sums, **kw))
