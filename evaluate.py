@@ -609,6 +609,8 @@ def cached_result(run_dir, key: dict, planner: dict, prov: dict):
     stale = ""
     for f in sorted((Path(run_dir) / "eval").rglob("results.json")):
         old = json.loads(f.read_text())
+        if "settings" not in old:  # another tool's results (bench/history_clone.py)
+            continue
         for res in old["settings"].values():
             # a setting with an execution of its own (--compare replan_every=n) says so
             if res.get("episodes_key", old.get("episodes_key")) != want_key:

@@ -142,6 +142,8 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     blind = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20, rewards=False))
     assert blind["scores"]["memoryless"] == res["scores"]["memoryless"]  # it never saw rewards
     assert (run / "eval/history_clone_no_rewards/results.md").is_file()
+    again = evaluate.evaluate(run, settings, compare=["tree_depth=0"])  # beside its results
+    assert all(v["returns"] == out["settings"][k]["returns"] for k, v in again["settings"].items())
     assert all(len(v) == 2 and np.isfinite(v).all() for v in res["scores"].values())
     eps = data.load_dataset("expert", "pen", str(tmp_path / "data"), 300)
     e = eps[0]
