@@ -17,8 +17,9 @@ import train
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "hopper-medium"
 
 
-def test_the_shipped_model_is_the_default_and_plans_a_decision():
+def test_the_shipped_model_is_the_default_and_plans_a_decision(monkeypatch):
     run = config.load_run(SHIPPED)
+    monkeypatch.setattr(config, "cpu_has_bf16", lambda: True)  # it was trained on one (AMX)
     default = train.parse(["--env", "hopper"])
     for k in train.MODEL_FIELDS:
         assert getattr(run.cfg, k) == getattr(default, k), (
