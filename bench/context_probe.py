@@ -99,17 +99,16 @@ def prior_state(run: config.Run, tokens, pad, rewards, blank: bool = False, own_
     per-step rewards ``(B, T, L)``; ``own_seen``: a prior that reads the context's real
     [G^(L), o, r_1..r_L] (``reads_seen``) reads what its codes reconstruct instead (what the
     raw inputs add beyond the codes)."""
-    rq, pr, c = run.model.rq, run.model.prior, run.cfg.context_len
+    model, c = run.model, run.cfg.context_len
     lay = run.cfg.rqvae.layout
     ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
-    codes = rq.encode(tokens[:, :c], ctx_pad)
+    codes = model.rq.encode(tokens[:, :c], ctx_pad)
     mean, std = (torch.as_tensor(x[lay.obs]) for x in (run.norm.mean, run.norm.std))
     obs = tokens[:, c, lay.obs] * std + mean
+    if own_seen:  # the planner's node without seen estimates it from the decoded codes
+        return model.node(obs, codes, ctx_pad)["h"]
     seen = data.seen_features(lay, run.norm.unnormalize(tokens[:, :c]), rewards[:, :c])
-    if own_seen:
-        x = rq.decode(codes, ctx_pad, obs)[0]  # as prior.LatentModel.node estimates them
-        seen = data.seen_features(lay, x, data.spread_return(x[..., lay.GL], lay.L, run.cfg.gamma))
-    return pr.context_state(obs, codes, ctx_pad, seen)[0]
+    return model.prior.context_state(obs, codes, ctx_pad, seen)[0]
 
 
 def ridge_r2(x: np.ndarray, y: np.ndarray, lam: float, per_target: bool = False):

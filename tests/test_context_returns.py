@@ -45,9 +45,10 @@ def follows_the_rewards(run_dir, sign_in_obs: bool = False, **kw) -> tuple[float
     eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3, sign_in_obs=sign_in_obs, **kw)
     L = run.cfg.macro_len
     per_token = [b[:SWITCH].reshape(-1, L).any(1) for b in bonus]
-    clean = np.array([not t.all() for t in per_token])
     if kw.get("bonus_spread"):
         clean = np.array([t.all() and not b[:SWITCH].all() for t, b in zip(per_token, bonus)])
+    else:
+        clean = np.array([not t.all() for t in per_token])
     flip_obs = lambda e: e.observations * np.array([1.0, -1.0, 1.0], np.float32)
     flipped = [
         dataclasses.replace(e, observations=flip_obs(e))
