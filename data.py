@@ -95,13 +95,23 @@ class TokenLayout:
         }
 
 
-def seen_features(layout: TokenLayout, tokens, rewards):
-    """What the agent saw of tokens beside their codes, ``[G^(L), o, r_1..r_L]`` ``(...,
-    1 + obs_dim + L)``: tokens ``(..., F)`` and their per-step rewards ``(..., L)``, both in
-    env units, numpy arrays or torch tensors."""
+def seen_features(layout: TokenLayout, tokens, rewards, step_obs):
+    """What the agent saw of tokens beside their codes, ``seen = [G^(L), o, r_1..r_L,
+    o_2..o_L]`` ``(..., 1 + obs_dim + L + (L-1) obs_dim)`` (``seen_width``): tokens ``(...,
+    F)``, their per-step rewards ``(..., L)`` and the L - 1 observations after each token's
+    first ``(..., L-1, obs_dim)``, all in env units, numpy arrays or torch tensors. The
+    prefixes ``[G^(L), o]`` and ``[G^(L), o, r]`` are the layouts of priors and planner
+    models that read less (``mcts.seen_of_stack``)."""
+    later = step_obs.reshape(*step_obs.shape[:-2], -1)
+    parts = [tokens[..., layout.seen], rewards, later]
     if isinstance(tokens, torch.Tensor):
-        return torch.cat([tokens[..., layout.seen], rewards.to(tokens.dtype)], -1)
-    return np.concatenate([tokens[..., layout.seen], rewards.astype(tokens.dtype)], -1)
+        return torch.cat([x.to(tokens.dtype) for x in parts], -1)
+    return np.concatenate(parts, -1).astype(tokens.dtype)
+
+
+def seen_width(obs_dim: int, L: int) -> int:
+    """The features of ``seen_features``: ``1 + obs_dim + L + (L - 1) obs_dim``."""
+    return 1 + obs_dim + L + (L - 1) * obs_dim
 
 
 def spread_return(GL, L: int, gamma: float):
@@ -109,6 +119,15 @@ def spread_return(GL, L: int, gamma: float):
     (where only a token's G^(L) is known, e.g. a stack the planner appended to a context)."""
     r = GL[..., None] / sum(gamma**i for i in range(L))
     return r.expand(*GL.shape, L) if isinstance(GL, torch.Tensor) else np.repeat(r, L, -1)
+
+
+def between(start: torch.Tensor, end: torch.Tensor, L: int) -> torch.Tensor:
+    """The L - 1 observations linearly between a token's first observation ``start`` and
+    the next token's ``end`` (both ``(..., obs_dim)``) -> ``(..., L-1, obs_dim)``: where a
+    token's later observations are unknown (a stack the planner appended, a context the
+    decoder reconstructed)."""
+    w = torch.arange(1, L, dtype=start.dtype, device=start.device).unsqueeze(-1) / L
+    return start.unsqueeze(-2) + w * (end - start).unsqueeze(-2)
 
 
 # --------------------------------------------------------------------------- dataset type
@@ -491,6 +510,15 @@ class TokenTable:
         r = self.rew[self.act0[ep][..., None] + tc[..., None] + np.arange(self.L)]
         return np.where((t < 0)[..., None], 0.0, r).astype(np.float32)
 
+    def step_obs(self, ep: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The L - 1 observations after the first of the tokens ``tokens(ep, t)``, at t + 1
+        .. t + L - 1 ``(*S, L-1, obs_dim)`` float32 (env units; the final observation
+        repeated past the end, zero at left pads)."""
+        T_e = self.lengths[ep][..., None]
+        tc = np.clip(t[..., None] + np.arange(1, self.L), 0, T_e)
+        o = self.obs[self.row0[ep][..., None] + tc]
+        return np.where((t < 0)[..., None, None], 0.0, o).astype(np.float32)
+
 
 # --------------------------------------------------------------------------- normalizer
 
@@ -568,6 +596,7 @@ class Chunk:
     valid: torch.Tensor  # (B, T) bool: a real token (loss mask)
     regime: torch.Tensor  # (B,) the episode's regime (for analysis only)
     rewards: torch.Tensor  # (B, T, L) each token's per-step rewards, env units, zero at pads
+    step_obs: torch.Tensor  # (B, T, L-1, obs_dim) each token's later observations, env units
 
 
 class ChunkSampler:
@@ -614,6 +643,7 @@ class ChunkSampler:
             torch.from_numpy(real),
             torch.from_numpy(self.table.regime[ep].astype(np.float32)),
             torch.from_numpy(self.table.rewards(eps, times)),
+            torch.from_numpy(self.table.step_obs(eps, times)),
         )
 
     def sample_index(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:

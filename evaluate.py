@@ -116,8 +116,8 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     """Context tokens at times ``t - cL .. t - L`` of the episodes ``live``, normalized with
     ``norm`` and zero at pads, as ``data.ChunkSampler`` lays out a chunk's context (G = 0: the
     encoder masks it anyway) -> tokens ``(R, c, F)``, pad ``(R, c)`` (before the start), and
-    what the agent saw of them, ``seen = [G^(L), o, r_1..r_L]`` in env units ``(R, c, 1 +
-    obs_dim + L)`` (zero at pads), from the real rewards and observations."""
+    what the agent saw of them, ``seen = [G^(L), o, r_1..r_L, o_2..o_L]`` in env units ``(R, c,
+    data.seen_width)`` (zero at pads), from the real rewards and observations."""
     obs, act, rew = hist.obs[live], hist.act[live], hist.rew[live]
     layout = data.TokenLayout(obs.shape[-1], act.shape[-1], L)
     starts = t + (np.arange(c) - c) * L  # (c,)
@@ -126,11 +126,12 @@ def context_tokens(hist: History, live, t: int, L: int, c: int, gamma: float, no
     GL = r @ gamma ** np.arange(L)  # (R, c)
     raw = layout.build(0.0, GL, obs[:, steps[:, 0]], act[:, steps])
     pad = np.broadcast_to(starts < 0, GL.shape).copy()
-    raw[pad], r[pad] = 0.0, 0.0
+    later = obs[:, steps[:, 1:]]  # (R, c, L-1, obs_dim)
+    raw[pad], r[pad], later[pad] = 0.0, 0.0, 0.0
     tokens = norm.normalize(raw)
     tokens[pad] = 0.0
     tokens[..., layout.G] = 0.0
-    return tokens, pad, data.seen_features(layout, raw, r)
+    return tokens, pad, data.seen_features(layout, raw, r, later)
 
 
 @dataclass
@@ -140,7 +141,7 @@ class Decision:
     obs: torch.Tensor  # (R, obs_dim) env units
     codes: torch.Tensor  # (R, c, D) context code stacks
     pad: torch.Tensor  # (R, c)
-    seen: torch.Tensor  # (R, c, 1 + obs_dim + L) the context's [G^(L), o, r], env units, real
+    seen: torch.Tensor  # (R, c, S) the context's [G^(L), o, r, o_2..o_L], env units, real
     plan: mcts.Plan
 
 

@@ -100,11 +100,12 @@ class PlannerModel(Protocol):
     values there); every other call is about candidates of those P nodes."""
 
     def node(self, obs, ctx, pad, seen=None):
-        """Per-node state for the calls below; ``seen`` ``(P, c, 1 + obs_dim + L)``: the
-        context tokens' [G^(L), o, r_1..r_L] in env units (at the root the real rewards and
-        observations; for the stacks a node's path appended, each stack's decoded G^(L), the
-        observation of the node it left and ``seen_of_stack``'s per-step rewards), or None (a
-        model that reads them uses its own estimate)."""
+        """Per-node state for the calls below; ``seen`` ``(P, c, S)``: the context tokens'
+        [G^(L), o, r_1..r_L, o_2..o_L] in env units (``data.seen_features``; at the root the
+        real rewards and observations; for the stacks a node's path appended, each stack's
+        decoded G^(L), the observation of the node it left and ``seen_of_stack``'s per-step
+        rewards and later observations), or None (a model that reads them uses its own
+        estimate)."""
 
     def sample(self, node, n_coarse: int, n_complete: int, u, temperature, top):
         """Candidate stacks ``(P, S, D)`` and untempered log-probs ``(P, S)``, drawn with
@@ -177,20 +178,24 @@ def keep_count(n_candidates, keep_frac: float):
     return max(1, math.ceil(x))
 
 
-def seen_of_stack(GL, obs, width: int, cfg: PlannerConfig) -> torch.Tensor:
+def seen_of_stack(GL, obs, next_obs, width: int, cfg: PlannerConfig) -> torch.Tensor:
     """What a child's context holds of the stack its parent played, in the layout of ``seen``
-    ``(..., width)``: its decoded G^(L) ``(...)``, the parent's observation ``(..., obs_dim)``
-    and, where ``seen`` has per-step rewards (width ``1 + obs_dim + L``), L equal rewards
-    with that G^(L) (``data.spread_return``; the decoder predicts no per-step rewards)."""
-    new = torch.cat([GL.unsqueeze(-1), obs], -1)
-    if width == new.shape[-1]:
-        return new
+    ``(..., width)`` (``data.seen_features``, or its prefix ``[G^(L), o]`` or ``[G^(L), o,
+    r]`` for a model that passes less): its decoded G^(L) ``(...)``, the parent's
+    observation ``(..., obs_dim)``, L equal per-step rewards with that G^(L)
+    (``data.spread_return``; the decoder predicts no per-step rewards) and the L - 1
+    observations on the line from the parent's to the child's decoded ``next_obs``."""
     L = cfg.macro_len
-    if width != new.shape[-1] + L:
-        raise ValueError(f"seen has {width} features, not 1 + obs_dim (+ L = {L})")
     # NOTE(deviation): inside the tree the prior reads a path's own stacks' per-step rewards
-    # as equal shares of their G^(L) (the real ones only for the context before the root)
-    return torch.cat([new, data.spread_return(GL, L, cfg.gamma)], -1)
+    # as equal shares of their G^(L) and their later observations as a straight line (the
+    # real ones only for the context before the root)
+    later = data.between(obs, next_obs, L).flatten(-2)
+    full = torch.cat([GL.unsqueeze(-1), obs, data.spread_return(GL, L, cfg.gamma), later], -1)
+    o = obs.shape[-1]
+    if width not in (1 + o, 1 + o + L, full.shape[-1]):
+        raise ValueError(f"seen has {width} features, not 1 + obs_dim (+ L (+ (L-1) obs_dim)) "
+                         f"with obs_dim = {o}, L = {L}")  # fmt: skip
+    return full[..., :width]
 
 
 def slide(x: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
@@ -257,7 +262,7 @@ def expand_level(
     """Propose, score and keep children for every node of one level of all R trees.
 
     obs ``(R, W, obs_dim)``, ctx ``(R, W, c, D)``, pad ``(R, W, c)``, parent_ok ``(R, W)``,
-    seen ``(R, W, c, 1 + obs_dim + L)`` the contexts' [G^(L), o, r_1..r_L] or None.
+    seen ``(R, W, c, S)`` the contexts' [G^(L), o, r_1..r_L, o_2..o_L] or None.
     Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
     per root, for ``value=blind`` only; ``greedy_first``: the greedy stack replaces each
     node's first sample, ``root_greedy``). Returns per kept child slot
@@ -296,7 +301,7 @@ def expand_level(
     pick = lambda x: x.gather(
         1, order.view(P, K, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:])
     )
-    kept = pick(stacks)  # (P, K, D)
+    kept, kept_obs = pick(stacks), pick(child_obs)  # (P, K, D), (P, K, obs_dim)
     host = (
         torch.cat(
             [
@@ -313,14 +318,14 @@ def expand_level(
         .numpy()
     )  # one device->host copy per level
     # successor nodes (o', ctx[1:] + [k]) (DESIGN.md "The context slides inside the tree");
-    # the kept stack is a real token (no pad) and enters with its decoded G^(L) and the
-    # observation it was played from
+    # the kept stack is a real token (no pad) and enters with its decoded G^(L), the
+    # observation it was played from and the line to the one it leads to
     child_ctx = slide(ctx.reshape(P, c, D), kept)
     child_pad = slide(pad.reshape(P, c), torch.zeros(P, K, dtype=torch.bool, device=dev))
     child_seen = None
     if seen is not None:
         parent_obs = obs.reshape(P, 1, -1).expand(-1, K, -1)
-        new = seen_of_stack(pick(own_GL), parent_obs, seen.shape[-1], cfg)
+        new = seen_of_stack(pick(own_GL), parent_obs, kept_obs, seen.shape[-1], cfg)
         child_seen = slide(seen, new).reshape(R, W * K, c, -1)
     return dict(
         logit=host[..., 0],
@@ -329,7 +334,7 @@ def expand_level(
         valid=host[..., 3] > 0.5,
         stack=host[..., 4:].astype(np.int64),
         K=K,
-        obs=pick(child_obs).reshape(R, W * K, -1),
+        obs=kept_obs.reshape(R, W * K, -1),
         ctx=child_ctx.reshape(R, W * K, c, D),
         pad=child_pad.reshape(R, W * K, c),
         seen=child_seen,
@@ -342,8 +347,8 @@ def build_tree(
 ) -> Tree:
     """App. A "Pre-constructing the Latent Search Space" for R roots at once.
 
-    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``, seen ``(R, c, 1 +
-    obs_dim)`` the context's [G^(L), o] (``PlannerModel.node``) or None; ``generators`` one
+    obs ``(R, obs_dim)`` env units, ctx ``(R, c, D)``, pad ``(R, c)``, seen ``(R, c, S)``
+    what the agent saw of the context (``PlannerModel.node``) or None; ``generators`` one
     ``torch.Generator`` per root; ``root``: ``model.node`` of the roots, when the caller has
     it. Level 1 proposes M x J stacks per root, levels 2..H
     propose B per node; every candidate is scored over N outcomes and the top kappa kept.

@@ -11,18 +11,21 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
   ``[h_t, depth embedding l, sum_{j<l} e(k_{t,j})]``. A stack is never expanded into D tokens.
 * ``prior_nll``, ``top_k_temp_cat``, batched sampling / log-probabilities for the planner.
 * Optional, not in the paper: what the agent saw of each context token beside its codes,
-  ``seen = [G^(L), o, r_1..r_L]`` in env units (``data.seen_features``), added to the
+  ``seen = [G^(L), o, r_1..r_L, o_2..o_L]`` in env units (``data.seen_features``), added to the
   embedding of its stack -- ``context_returns`` its real G^(L) on a symlog scale (the
   reward reaches the prior even where the codes dropped it), ``context_obs`` its first
   observation (the codes are observation-conditioned: without it the prior reads the
   context's actions and rewards only relative to an observation it never sees),
   ``context_rewards`` its L per-step rewards on a symlog scale (what a sum over the macro
-  step averages away: on pen each reward is one equation in the hidden goal).
+  step averages away: on pen each reward is one equation in the hidden goal),
+  ``context_step_obs`` its L - 1 later observations (the ones its per-step rewards were
+  earned in beside the first).
 * Optional loss terms, not in the paper: ``action_loss`` (a linear read-out of the current
   state regressing the data's macro-action) and ``depth_weights`` (per-depth NLL weights).
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
-``w`` width, ``n`` samples per row, ``1 + obs_dim + L`` the features of ``seen``.
+``w`` width, ``n`` samples per row, ``S = 1 + obs_dim + L + (L-1) obs_dim`` the features of
+``seen`` (``data.seen_width``).
 """
 
 from __future__ import annotations
@@ -64,8 +67,11 @@ class PriorConfig:
     context_rewards: bool = False
     """Also read each context token's L real per-step rewards (symlog, standardized) beside
     its codes (DESIGN.md "The context's rewards"; off: the paper's prior, codes only)."""
+    context_step_obs: bool = False
+    """Also read each context token's L - 1 real later observations (normalized) beside its
+    first (DESIGN.md "The context's rewards"; off: the paper's prior, codes only)."""
     macro_len: int = 3
-    """L (set from the run): the per-step rewards of a context token (``context_rewards``)."""
+    """L (set from the run): the per-step rewards and observations of a context token."""
     action_loss: float = 0.0
     """Weight of an auxiliary loss: a linear read-out of the current position's trunk state
     regresses the data's macro-action there (normalized units), so the state must carry what
@@ -86,7 +92,8 @@ class PriorConfig:
     def reads_seen(self) -> bool:
         """Whether the prior reads ``seen`` (the context's real G^(L), observations or
         per-step rewards)."""
-        return self.context_returns or self.context_obs or self.context_rewards
+        return (self.context_returns or self.context_obs or self.context_rewards
+                or self.context_step_obs)  # fmt: skip
 
 
 PRIOR_PRESETS = {
@@ -225,8 +232,10 @@ class Prior(nn.Module):
             # (bonuses) with the small part that carries the hidden variable, and what that
             # part says can depend on the observation it was earned in (pen: the pen's
             # orientation times the hidden goal's) -- only a joint nonlinear read has both
+            L = cfg.macro_len
             n_in = (int(cfg.context_returns) + cfg.obs_dim * int(cfg.context_obs)
-                    + cfg.macro_len * int(cfg.context_rewards))  # fmt: skip
+                    + L * int(cfg.context_rewards)
+                    + (L - 1) * cfg.obs_dim * int(cfg.context_step_obs))  # fmt: skip
             self.seen_emb = nn.Sequential(nn.Linear(n_in, w), nn.GELU(), nn.Linear(w, w))
             self.register_buffer("gl_stats", torch.tensor(gl_stats, dtype=torch.float32))
             if cfg.context_rewards:
@@ -239,10 +248,11 @@ class Prior(nn.Module):
 
     def seen_features(self, seen, pad, start: int):
         """What the trunk adds for what the agent saw of the context tokens at positions
-        ``start ..``: seen ``(B, T', 1 + obs_dim + L)`` = [G^(L), o, r_1..r_L] in env units ->
+        ``start ..``: seen ``(B, T', S)`` = [G^(L), o, r_1..r_L, o_2..o_L] in env units ->
         ``(B, T', w)``, ``seen_emb`` of the standardized ``symlog(G^(L))``
-        (``context_returns``), the normalized observation (``context_obs``) and the
-        standardized ``symlog`` of the per-step rewards (``context_rewards``); zero on pads
+        (``context_returns``), the normalized observation (``context_obs``), the
+        standardized ``symlog`` of the per-step rewards (``context_rewards``) and the
+        normalized later observations (``context_step_obs``); zero on pads
         and from the current token on (position c: its rewards are what the planner
         predicts, masked as in the encoder; its observation is the current one, read at
         every position)."""
@@ -251,11 +261,14 @@ class Prior(nn.Module):
         x = []
         if self.cfg.context_returns:
             x.append((symlog(seen[..., :1]) - self.gl_stats[0]) / self.gl_stats[1])
-        o_end = 1 + self.cfg.obs_dim
+        o_end, r_end = 1 + self.cfg.obs_dim, 1 + self.cfg.obs_dim + self.cfg.macro_len
         if self.cfg.context_obs:
             x.append((seen[..., 1:o_end] - self.obs_mean) / self.obs_std)
         if self.cfg.context_rewards:
-            x.append((symlog(seen[..., o_end:]) - self.r_stats[0]) / self.r_stats[1])
+            x.append((symlog(seen[..., o_end:r_end]) - self.r_stats[0]) / self.r_stats[1])
+        if self.cfg.context_step_obs:
+            later = seen[..., r_end:].unflatten(-1, (-1, self.cfg.obs_dim))
+            x.append(((later - self.obs_mean) / self.obs_std).flatten(-2))
         return self.seen_emb(torch.where(known, torch.cat(x, -1), 0.0)) * known
 
     def trunk_states(
@@ -263,7 +276,7 @@ class Prior(nn.Module):
     ):
         """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
         ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``,
-        ``seen`` ``(B, T', 1 + obs_dim + L)`` those tokens' [G^(L), o, r_1..r_L] in env units
+        ``seen`` ``(B, T', S)`` those tokens' [G^(L), o, r_1..r_L, o_2..o_L] in env units
         (read with ``context_returns`` / ``context_obs`` / ``context_rewards`` only; required
         there when a context position is among them).
 
@@ -279,7 +292,7 @@ class Prior(nn.Module):
                 raise ValueError(
                     "this prior reads what the agent saw of its context (context_returns / "
                     "context_obs / context_rewards): pass seen, the context tokens' [G^(L), "
-                    "o, r_1..r_L] in env units (data.seen_features)"
+                    "o, r_1..r_L, o_2..o_L] in env units (data.seen_features)"
                 )
             e = e + self.seen_features(seen, pad, start)
         e = torch.where(pad.unsqueeze(-1), self.pad, e)
@@ -312,7 +325,7 @@ class Prior(nn.Module):
 
     def forward(self, codes, pad, obs, seen=None, read_actions: bool = False):
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
-        (``seen`` ``(B, T, 1 + obs_dim + L)``: the tokens' [G^(L), o, r_1..r_L], env units,
+        (``seen`` ``(B, T, S)``: the tokens' [G^(L), o, r_1..r_L, o_2..o_L], env units,
         for a prior that reads it); with ``read_actions`` also the action read-out of the current
         position ``(B, action_size)`` (``action_loss``; in the forward, so that a
         DistributedDataParallel wrapper syncs its gradients)."""
@@ -341,7 +354,7 @@ class Prior(nn.Module):
 
     def context_state(self, obs, ctx, pad, seen=None):
         """Trunk over a context: obs ``(N, obs_dim)`` env units, ctx ``(N, c, D)``, pad
-        ``(N, c)``, seen ``(N, c, 1 + obs_dim + L)`` the context's [G^(L), o, r_1..r_L] (for
+        ``(N, c)``, seen ``(N, c, S)`` the context's [G^(L), o, r_1..r_L, o_2..o_L] (for
         a prior that reads it) -> h ``(N, w)`` predicting the current stack (position c),
         and the cache."""
         h, cache = self.trunk_states(ctx, pad, obs, seen=seen)
@@ -438,9 +451,9 @@ def action_mse(pred, target, mask) -> torch.Tensor:
 
 def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
     """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
-    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, seen ``(B, T, 1 +
-    obs_dim + L)`` the tokens' [G^(L), o, r_1..r_L] in env units (read only by a prior that
-    reads them, ``reads_seen``); actions ``(B, L * act_dim)`` the current token's
+    ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, seen ``(B, T, S)``
+    the tokens' [G^(L), o, r_1..r_L, o_2..o_L] in env units (read only by a prior that reads
+    them, ``reads_seen``); actions ``(B, L * act_dim)`` the current token's
     macro-action, normalized (read only with ``action_loss``). -> ``prior_nll``'s dict and
     ``loss``, what to minimize: the NLL (over depths weighted by ``depth_weights``), plus
     ``action_loss`` times ``action_mse``."""
@@ -486,14 +499,18 @@ class LatentModel:
 
     @torch.inference_mode()
     def node(self, obs, ctx, pad, seen=None) -> dict:
-        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, seen ``(P, c, 1 +
-        obs_dim + L)`` the context's [G^(L), o, r_1..r_L] in env units where known (None: the
+        """obs ``(P, obs_dim)`` env units, ctx ``(P, c, D)``, pad ``(P, c)``, seen ``(P, c, S)``
+        the context's [G^(L), o, r_1..r_L, o_2..o_L] in env units where known (None: the
         decoder's reconstruction of them from the codes, its G^(L) spread evenly over the L
-        steps; read only by a prior that reads them)."""
+        steps, its observations joined by straight lines; read only by a prior that reads
+        them)."""
         x, dcache = self.rq.decode(ctx, pad, obs)
         if seen is None and self.prior.cfg.reads_seen:
             lay, gamma = self.rq.cfg.layout, self.gamma
-            seen = data.seen_features(lay, x, data.spread_return(x[..., lay.GL], lay.L, gamma))
+            o = x[..., lay.obs]
+            nxt = torch.cat([o[:, 1:], obs.unsqueeze(1)], 1)  # each token's next observation
+            r = data.spread_return(x[..., lay.GL], lay.L, gamma)
+            seen = data.seen_features(lay, x, r, data.between(o, nxt, lay.L))
         h, pcache = self.prior.context_state(obs, ctx, pad, seen)
         return {"obs": obs, "h": h, "pcache": pcache, "dcache": dcache}
 

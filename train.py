@@ -426,11 +426,11 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     pr_loss = compiled(prior.loss, "the prior's loss") if fast else prior.loss
 
-    def prior_batch(tokens, pad, valid, codes, rewards, net=pr):
+    def prior_batch(tokens, pad, valid, codes, rewards, later, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
-        known = None  # [G^(L), o, r_1..r_L] in env units, for a prior that reads them
+        known = None  # [G^(L), o, r_1..r_L, o_2..o_L] in env units, for a prior that reads them
         if cfg.prior.reads_seen:
-            known = data.seen_features(lay, norm.unnormalize(tokens), rewards)
+            known = data.seen_features(lay, norm.unnormalize(tokens), rewards, later)
         acts = tokens[:, c, act] if cfg.prior.action_loss > 0 else None  # normalized
         return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts)
 
@@ -440,11 +440,12 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         tokens, pad, valid = to(chunk)
         with torch.autocast(torch.device(device).type, enabled=False):
             codes = table.codes(rq, idx, tokens, pad)  # fp32: the codes the planner will see
-        out = prior_batch(tokens, pad, valid, codes, chunk.rewards.to(device), net)
+        steps = chunk.rewards.to(device), chunk.step_obs.to(device)
+        out = prior_batch(tokens, pad, valid, codes, *steps, net)
         return out["loss"], out
 
-    val_rewards = val_chunk.rewards.to(device)
-    pr_val = lambda: prior_batch(val_tokens, val_pad, val_valid, val_codes, val_rewards)
+    val_steps = val_chunk.rewards.to(device), val_chunk.step_obs.to(device)
+    pr_val = lambda: prior_batch(val_tokens, val_pad, val_valid, val_codes, *val_steps)
     saved_pr = {**saved, "rqvae_file": str(run / "rqvae.pt")}  # the stage-1 file it used
     train_stage(job, "prior", pr, pr_step, pr_val, cfg.stage2, saved_pr)
     if logger:

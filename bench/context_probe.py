@@ -94,11 +94,14 @@ def held_out_chunks(cfg: config.TrainConfig, norm, n: int, before: int = 0):
 
 
 @torch.no_grad()
-def prior_state(run: config.Run, tokens, pad, rewards, blank: bool = False, own_seen: bool = False):
+def prior_state(
+    run: config.Run, tokens, pad, rewards, later, blank: bool = False, own_seen: bool = False
+):
     """h ``(B, w)`` at the current token (position c) of chunks ``tokens`` ``(B, T, F)`` with
-    per-step rewards ``(B, T, L)``; ``own_seen``: a prior that reads the context's real
-    [G^(L), o, r_1..r_L] (``reads_seen``) reads what its codes reconstruct instead (what the
-    raw inputs add beyond the codes)."""
+    per-step rewards ``(B, T, L)`` and later observations ``(B, T, L-1, obs_dim)`` (env
+    units); ``own_seen``: a prior that reads the context's real
+    [G^(L), o, r_1..r_L, o_2..o_L] (``reads_seen``) reads what its codes reconstruct instead
+    (what the raw inputs add beyond the codes)."""
     model, c = run.model, run.cfg.context_len
     lay = run.cfg.rqvae.layout
     ctx_pad = torch.ones_like(pad[:, :c]) if blank else pad[:, :c]
@@ -107,7 +110,8 @@ def prior_state(run: config.Run, tokens, pad, rewards, blank: bool = False, own_
     obs = tokens[:, c, lay.obs] * std + mean
     if own_seen:  # the planner's node without seen estimates it from the decoded codes
         return model.node(obs, codes, ctx_pad)["h"]
-    seen = data.seen_features(lay, run.norm.unnormalize(tokens[:, :c]), rewards[:, :c])
+    seen = data.seen_features(lay, run.norm.unnormalize(tokens[:, :c]), rewards[:, :c],
+                              later[:, :c])  # fmt: skip
     return model.prior.context_state(obs, codes, ctx_pad, seen)[0]
 
 
@@ -165,17 +169,22 @@ def mlp_r2(x: np.ndarray, y: np.ndarray, epochs: int, per_target: bool = False, 
 def sensitivity(run: config.Run, ch, field: slice, shift: float) -> dict:
     """KL(base || shifted) of the depth-1 distribution and the share of changed greedy
     depth-1 codes when the context tokens' ``field`` moves by ``shift`` (normalized; a shift
-    of G^(L) moves each of the token's per-step rewards by its equal share too)."""
+    of G^(L) moves each of the token's per-step rewards by its equal share too, one of the
+    observations its later observations by as much)."""
     c, pr, lay = run.cfg.context_len, run.model.prior, run.cfg.rqvae.layout
-    moved, rewards = ch.tokens.clone(), ch.rewards.clone()
+    moved, rewards, later = ch.tokens.clone(), ch.rewards.clone(), ch.step_obs.clone()
     real = ~ch.pad[:, :c]
     moved[:, :c, field] += shift * real.unsqueeze(-1)
     if field.start == lay.GL:
         by = torch.tensor(shift * run.norm.std[lay.GL]) * real
         rewards[:, :c] += data.spread_return(by, lay.L, run.cfg.gamma)
-    state = lambda tok, rew: prior_state(run, tok, ch.pad, rew)
-    base = torch.log_softmax(pr.head_logits(state(ch.tokens, ch.rewards), None, 0), -1)
-    new = torch.log_softmax(pr.head_logits(state(moved, rewards), None, 0), -1)
+    if field == lay.obs:
+        by = torch.as_tensor(shift * run.norm.std[lay.obs], dtype=later.dtype)
+        later[:, :c] += by * real[..., None, None]
+    state = lambda tok, rew, lat: prior_state(run, tok, ch.pad, rew, lat)
+    base = state(ch.tokens, ch.rewards, ch.step_obs)
+    base = torch.log_softmax(pr.head_logits(base, None, 0), -1)
+    new = torch.log_softmax(pr.head_logits(state(moved, rewards, later), None, 0), -1)
     kl = (base.exp() * (base - new)).sum(-1)
     changed = base.argmax(-1) != new.argmax(-1)
     return {"kl": float(kl.mean()), "greedy_changed": float(changed.float().mean())}
@@ -191,14 +200,15 @@ def main(args: ProbeConfig) -> dict:
     # what the agent's inputs hold: the context tokens and the current observation (not the
     # current token's action or G^(L): the data's own answer)
     raw = np.c_[ch.tokens[:, :c].flatten(1).numpy(), ch.tokens[:, c, lay.obs].numpy()]
+    inputs = (ch.tokens, ch.pad, ch.rewards, ch.step_obs)
     states = {
-        "full context": prior_state(run, ch.tokens, ch.pad, ch.rewards).numpy(),
-        "context blanked": prior_state(run, ch.tokens, ch.pad, ch.rewards, blank=True).numpy(),
+        "full context": prior_state(run, *inputs).numpy(),
+        "context blanked": prior_state(run, *inputs, blank=True).numpy(),
         "the raw inputs (context tokens + current observation), no model": raw,
         "the current observation alone, no model": ch.tokens[:, c, lay.obs].numpy(),
     }
     if run.model.prior.cfg.reads_seen:
-        own = prior_state(run, ch.tokens, ch.pad, ch.rewards, own_seen=True).numpy()
+        own = prior_state(run, *inputs, own_seen=True).numpy()
         states = {"full context, G^(L), o and r as its codes reconstruct them": own, **states}
     per = {k: ridge_r2(x, target, args.ridge, per_target=True) for k, x in states.items()}
     if args.mlp_epochs:

@@ -87,7 +87,7 @@ def falling_episodes(n=150, T=40, p_fall=0.08, seed=0):
 
 def reward_goal_episodes(
     n=400, T=6, switch=4, obs_dim=6, bonus=20.0, p_bonus=0.3, seed=0, sign_in_obs=False,
-    bonus_spread=0.0,
+    bonus_spread=0.0, goal_in_later_obs=False,
 ):  # fmt: skip
     """A hidden goal ``g = +-1`` per episode that only the rewards reveal before it matters.
     Until step ``switch`` the actions are uniform noise, whatever g; from then on they are
@@ -104,7 +104,11 @@ def reward_goal_episodes(
 
     ``bonus_spread``: each bonus drawn uniformly from ``bonus +- bonus_spread``, so that a sum
     of rewards that holds a bonus (a token's G^(L)) says next to nothing about g, while each
-    bonus-free step's own reward still says it exactly."""
+    bonus-free step's own reward still says it exactly.
+
+    ``goal_in_later_obs``: the rewards say nothing (0 beside the bonuses); observation column
+    1 shows g at the odd steps before the switch only (0 elsewhere), so a context of tokens
+    that start at even steps holds g in its tokens' later observations alone."""
     rng = np.random.default_rng(seed)
     eps, bonus_steps = [], []
     for _ in range(n):
@@ -117,6 +121,9 @@ def reward_goal_episodes(
         a = rng.uniform(-1, 1, (T, 2))
         a[switch:] = 0.7 * g + rng.normal(0, 0.05, (T - switch, 2))
         b = rng.random(T) < p_bonus
+        if goal_in_later_obs:
+            o[:, 1] = np.where((np.arange(T + 1) < switch) & (np.arange(T + 1) % 2 == 1), g, 0.0)
+            sign = 0.0
         r = np.where(b, bonus + rng.uniform(-bonus_spread, bonus_spread, T), 0.3 * g * sign)
         trunc = np.zeros(T, bool)
         trunc[-1] = True

@@ -4,7 +4,8 @@ goal shows only in the rewards, and only in small rewards beside large uninforma
 macro-action of the goal the rewards reveal; the paper's prior, which sees the context only
 through its codes, plays a coin flip. Where every token's G^(L) holds a bonus of random size
 and only single steps are bonus-free, only a prior that reads the per-step rewards
-(``context_rewards``) hears the goal."""
+(``context_rewards``) hears the goal; where only the observations inside a token show it,
+only a prior that reads them (``context_step_obs``) sees it."""
 
 import dataclasses
 import shutil
@@ -28,7 +29,8 @@ def greedy_sign(run: config.Run, episodes) -> np.ndarray:
     s = data.ChunkSampler(episodes, run.cfg.macro_len, c, run.cfg.gamma, run.norm)
     ch = s.chunk_at(np.arange(len(episodes)), np.full(len(episodes), SWITCH))
     lay = run.cfg.rqvae.layout
-    seen = data.seen_features(lay, run.norm.unnormalize(ch.tokens[:, :c]), ch.rewards[:, :c])
+    raw = run.norm.unnormalize(ch.tokens[:, :c])
+    seen = data.seen_features(lay, raw, ch.rewards[:, :c], ch.step_obs[:, :c])
     codes = model.rq.encode(ch.tokens[:, :c], ch.pad[:, :c])
     obs = torch.as_tensor(np.stack([e.observations[SWITCH] for e in episodes]))
     node = model.node(obs, codes, ch.pad[:, :c], seen)
@@ -38,9 +40,10 @@ def greedy_sign(run: config.Run, episodes) -> np.ndarray:
 def follows_the_rewards(run_dir, sign_in_obs: bool = False, **kw) -> tuple[float, float]:
     """Share of held-out episodes whose greedy action has the sign of the goal the context's
     rewards say: as recorded, and with the goal-bearing rewards negated (the same actions,
-    observations and bonuses) -- or with ``sign_in_obs`` the context's observed sign negated
-    (the same rewards) -- over the contexts where some token has no bonus at all (with
-    ``bonus_spread`` in ``kw``: where every token holds a bonus but some step has none)."""
+    observations and bonuses) -- or with ``sign_in_obs`` (or ``goal_in_later_obs`` in ``kw``)
+    the context's observed sign negated (the same rewards) -- over the contexts where some
+    token has no bonus at all (with ``bonus_spread`` in ``kw``: where every token holds a
+    bonus but some step has none)."""
     run = config.load_run(run_dir)
     eps, bonus = reward_goal_episodes(n=300, seed=1, obs_dim=3, sign_in_obs=sign_in_obs, **kw)
     L = run.cfg.macro_len
@@ -52,7 +55,7 @@ def follows_the_rewards(run_dir, sign_in_obs: bool = False, **kw) -> tuple[float
     flip_obs = lambda e: e.observations * np.array([1.0, -1.0, 1.0], np.float32)
     flipped = [
         dataclasses.replace(e, observations=flip_obs(e))
-        if sign_in_obs
+        if sign_in_obs or kw.get("goal_in_later_obs")
         else dataclasses.replace(e, rewards=np.where(b, e.rewards, -e.rewards))
         for e, b in zip(eps, bonus)
     ]
@@ -133,3 +136,17 @@ def test_the_prior_hears_per_step_rewards_only_with_context_rewards(tmp_path):
     sums = train.fit(cfg, episodes)
     steps = retrain_prior(cfg, sums, "steps", episodes, context_rewards=True)
     assert_follows_only_with(follows_the_rewards(steps, **kw), follows_the_rewards(sums, **kw))
+
+
+def test_the_prior_sees_a_tokens_later_observations_only_with_context_step_obs(tmp_path):
+    """The goal shows only in the observations at odd steps, the context's tokens start at
+    even ones: a prior that reads each context token's first observation (``context_obs``)
+    plays a coin flip, one that reads its later observations too follows the goal, and
+    follows the negated goal when those observations are negated."""
+    kw = dict(goal_in_later_obs=True, p_bonus=0.0)
+    episodes, _ = reward_goal_episodes(obs_dim=3, **kw)
+    base = tiny_config(tmp_path)
+    cfg = dataclasses.replace(base, prior=dataclasses.replace(base.prior, context_obs=True))
+    first = train.fit(cfg, episodes)
+    later = retrain_prior(cfg, first, "later", episodes, context_step_obs=True)
+    assert_follows_only_with(follows_the_rewards(later, **kw), follows_the_rewards(first, **kw))

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 
+import data
 import evaluate
 import mcts
 from synthetic import tiny_latent_model
@@ -84,25 +85,30 @@ def test_node_counts_and_keeping():
     assert (tree.parent[:, tree.level == 2] >= 1).all()
 
 
-@pytest.mark.parametrize("value, rewards", [("full", True), ("blind", True), ("full", False)])
-def test_the_context_slides_inside_the_tree(value, rewards):
+@pytest.mark.parametrize(
+    "value, seen", [("full", "steps"), ("blind", "steps"), ("full", "rewards"), ("full", "obs")]
+)
+def test_the_context_slides_inside_the_tree(value, seen):
     """A child's context is its parent's shifted by one plus the edge's stack (and its pad
-    and the context's [G^(L), o, r_1..r_L] shifted likewise, the edge's decoded G^(L), the
-    parent's observation and L equal rewards with that G^(L) appended): (o', ctx[1:] + [k])
-    (DESIGN.md "The context slides inside the tree")."""
+    and the context's [G^(L), o, r_1..r_L, o_2..o_L] shifted likewise, the edge's decoded
+    G^(L), the parent's observation, L equal rewards with that G^(L) and the L - 1
+    observations on the line to the child's appended): (o', ctx[1:] + [k]) (DESIGN.md "The
+    context slides inside the tree"); a model may pass the prefixes [G^(L), o, r] and [G^(L),
+    o] of that layout."""
     model = Fake(np.random.default_rng(0).normal(size=997))
     R, c, L = 2, 3, 3
-    F = 3 + L * rewards  # [G^(L), o, r_1..r_L] with a 2-dim observation (or [G^(L), o])
+    F = {"obs": 3, "rewards": 3 + L, "steps": data.seen_width(2, L)}[seen]  # obs_dim 2
     ctx = torch.randint(0, 50, (R, c, 1))
     pad = torch.tensor([[True, True, False], [False, False, False]])
-    seen = torch.randn(R, c, F)
+    context = torch.randn(R, c, F)
     obs = torch.randn(R, 2)
-    tree = mcts.build_tree(model, obs, ctx, pad, cfg(value=value, macro_len=L), gens([0, 1]), seen)
+    planner = cfg(value=value, macro_len=L)
+    tree = mcts.build_tree(model, obs, ctx, pad, planner, gens([0, 1]), context)
     assert len(model.nodes) == 3  # H = 3 levels: the root, then its children, grandchildren
-    assert torch.equal(model.nodes[0][2], seen)
+    assert torch.equal(model.nodes[0][2], context)
     for h in (1, 2):  # the nodes of level h + 1 are the kept children of level h
         parent_ctx, parent_pad, parent_seen, parent_obs = model.nodes[h - 1]
-        child_ctx, child_pad, child_seen, _ = model.nodes[h]
+        child_ctx, child_pad, child_seen, child_obs = model.nodes[h]
         W = parent_ctx.shape[0] // R
         K = child_ctx.shape[0] // (R * W)
         p_ctx = parent_ctx.reshape(R, W, 1, c, 1).expand(-1, -1, K, -1, -1).reshape(R, -1, c, 1)
@@ -121,10 +127,16 @@ def test_the_context_slides_inside_the_tree(value, rewards):
         assert torch.allclose(child_seen[:, :, -1, 0][ok], edge_gl[ok])
         # the edge was played from its parent node's observation
         assert torch.equal(child_seen[:, :, -1, 1:3], per_child(parent_obs).reshape(R, -1, 2))
-        if rewards:  # r (1 + gamma + gamma^2) = G^(L), the same r at each step
-            r = child_seen[:, :, -1, 3:]
+        if seen != "obs":  # r (1 + gamma + gamma^2) = G^(L), the same r at each step
+            r = child_seen[:, :, -1, 3 : 3 + L]
             assert torch.allclose(r, r[..., :1].expand_as(r))
             assert torch.allclose(r[..., 0][ok] * (1 + 0.99 + 0.99**2), edge_gl[ok])
+        if seen == "steps":  # o + k/L (o' - o), k = 1 .. L-1: thirds from the parent to the child
+            o0 = per_child(parent_obs).reshape(R, -1, 1, 2)
+            o1 = child_obs.reshape(R, -1, 1, 2)
+            want = o0 + torch.tensor([[1 / 3], [2 / 3]]) * (o1 - o0)
+            got = child_seen[:, :, -1, 3 + L :].reshape(R, -1, L - 1, 2)
+            torch.testing.assert_close(got, want)
 
 
 def test_duplicates_merged_before_keeping():

@@ -378,10 +378,16 @@ def test_the_agent_builds_its_context_as_training_chunks_do():
             rtol=1e-5,
         )
         raw = sampler.normalizer.unnormalize(ch.tokens[:, :c].numpy())
-        want = data.seen_features(data.TokenLayout(11, 3, L), raw, ch.rewards[:, :c].numpy())
+        steps = ch.rewards[:, :c].numpy(), ch.step_obs[:, :c].numpy()
+        want = data.seen_features(data.TokenLayout(11, 3, L), raw, *steps)
         np.testing.assert_allclose(seen, np.where(pad[..., None], 0.0, want), atol=1e-4)
-        r = seen[..., -L:]  # the per-step rewards: the episode's own, and their G^(L)
+        assert seen.shape[-1] == data.seen_width(11, L)
+        r = seen[..., 12 : 12 + L]  # the per-step rewards: the episode's own, and their G^(L)
         np.testing.assert_allclose(r @ g ** np.arange(L), seen[..., 0], atol=1e-4)
+        for i in np.flatnonzero(~pad[0]):  # the later observations: the episode's own
+            start = t + (i - c) * L
+            later = seen[0, i, 12 + L :].reshape(L - 1, 11)
+            np.testing.assert_allclose(later, ep[0].observations[start + 1 : start + L], atol=1e-6)
         assert pad.sum() == c - min(c, t // L)  # a context token needs a whole macro step
 
 
