@@ -458,9 +458,14 @@ def evaluate(
         )
     if len(labels) > 1:
         results["paired"] = paired_differences(name, slots, results, labels)
-    sub = "compare__" + folder_name(labels) if compare else ""
-    write_results(results, Path(out_dir or results_dir(run_dir, settings, sub)))
+    write_results(results, Path(out_dir or compare_dir(run_dir, settings, compare)))
     return results
+
+
+def compare_dir(run_dir, settings: EvalSettings, compare=()) -> Path:
+    """Where ``evaluate`` writes the results of ``--compare`` labels ``compare`` (none: the
+    run's own planner)."""
+    return results_dir(run_dir, settings, "compare__" + folder_name(compare) if compare else "")
 
 
 def episode_seeds(seed: int, n: int) -> list[int]:

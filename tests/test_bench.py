@@ -244,3 +244,42 @@ def test_latency_breakdown_times_every_planner_call():
     calls = {"node", "sample", "current_return", "sample_outcomes", "decode_next"}
     assert calls | {"macro_action", "other"} == set(parts)
     assert all(parts[k] > 0 for k in calls)
+
+
+def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
+    """``bench/paired.py``: the per-episode differences of two columns on the same episodes,
+    per set and pooled; columns on other episodes, or a set not evaluated, are refused."""
+    import evaluate
+
+    paired = bench("paired")
+    compare = ("tree_depth=3", "bc")
+    rng = np.random.default_rng(0)
+    scores = {}
+    for run in ("a", "b"):
+        for s in (0, 2):
+            ret = {k: rng.normal(1000, 300, 5).tolist() for k in compare}
+            key = {"seeds": evaluate.episode_seeds(s, 5)}
+            res = {"env": "hopper", "episodes_key": key,
+                   "settings": {k: {"returns": v} for k, v in ret.items()}}  # fmt: skip
+            out = evaluate.compare_dir(tmp_path / run, config.EvalSettings(seed=s), compare)
+            out.mkdir(parents=True)
+            (out / "results.json").write_text(json.dumps(res))
+            norm = lambda v: envs.normalized_score("hopper", np.array(v))
+            scores[run, s] = {k: norm(v) for k, v in ret.items()}
+    cfg = paired.PairedConfig(a=f"{tmp_path / 'a'}:tree_depth=3", b=f"{tmp_path / 'b'}:bc",
+                              compare=compare, sets=(0, 2))  # fmt: skip
+    rows = paired.main(cfg)["rows"]
+    d = np.concatenate([scores["a", s]["tree_depth=3"] - scores["b", s]["bc"] for s in (0, 2)])
+    assert rows["pooled"]["n"] == 10
+    np.testing.assert_allclose(rows["pooled"]["diff"], d.mean())
+    np.testing.assert_allclose(rows["pooled"]["diff_se"], d.std(ddof=1) / np.sqrt(10))
+    np.testing.assert_allclose(rows["set 2"]["diff"], d[5:].mean())
+    assert "pooled (10)" in capsys.readouterr().out
+    with pytest.raises(FileNotFoundError, match="--eval.seed 3 --compare tree_depth=3 bc"):
+        paired.main(paired.PairedConfig(a=cfg.a, b=cfg.b, compare=compare, sets=(3,)))
+    other = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=2), compare)
+    res = json.loads((other / "results.json").read_text())
+    res["episodes_key"] = {"seeds": [9, 9, 9, 9, 9]}
+    (other / "results.json").write_text(json.dumps(res))
+    with pytest.raises(ValueError, match="set 2.*different episodes"):
+        paired.main(cfg)

@@ -1,0 +1,124 @@
+"""Paired differences of two evaluated columns, per episode set and pooled over the sets.
+
+Each column is a run and one of its ``evaluate.py --compare`` settings (``bc`` included);
+both must have been evaluated on the same episodes (the same ``episodes_key``: env seeds,
+regimes, execution) in each set ``--eval.seed N``. The difference is taken per episode, on
+the normalized score, so the episode's own luck cancels (the brief's "paired"); the pooled
+row is the mean +- SE over all the sets' episodes. Nothing is evaluated here: a missing set
+names the ``evaluate.py`` command that makes it.
+
+    python bench/paired.py --a runs/<A>:tree_depth=3 --b runs/<A>:bc --sets 0 2 \
+        --compare tree_depth=3 tree_depth=0 bc
+    python bench/paired.py --a runs/<A>:tree_depth=3 --b runs/<B>:tree_depth=3 --sets 0 2 3 \
+        --compare tree_depth=3 tree_depth=0 bc --out bench/results/paired.json
+
+Shapes: ``n`` episodes per set (from the results files).
+"""
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import data  # noqa: E402
+import envs  # noqa: E402
+import evaluate  # noqa: E402
+from config import EvalSettings  # noqa: E402
+
+
+@dataclass
+class PairedConfig:
+    a: str = ""
+    """The first column, ``RUN:SETTING`` (e.g. ``runs/<run>:tree_depth=3``)."""
+    b: str = ""
+    """The column subtracted from it, ``RUN:SETTING`` (e.g. ``runs/<run>:bc``)."""
+    compare: tuple[str, ...] = ("tree_depth=3", "tree_depth=0", "bc")
+    """The ``--compare`` labels the runs were evaluated with (their results folder)."""
+    sets: tuple[int, ...] = (0,)
+    """Episode sets (``--eval.seed``) to pair and pool."""
+    masked: bool = False
+    """The ``--eval.masked`` results of the runs."""
+    out: str = ""
+    """Also write the table as JSON here."""
+
+
+def split_column(spec: str) -> tuple[str, str]:
+    run, sep, label = spec.rpartition(":")
+    if not sep or not run or not label:
+        raise ValueError(f"a column is RUN:SETTING (e.g. runs/<run>:tree_depth=3), got {spec!r}")
+    return run, label
+
+
+def column(run: str, label: str, compare, seed: int, masked: bool) -> tuple[np.ndarray, dict]:
+    """Normalized scores ``(n,)`` of setting ``label`` of ``run`` on episode set ``seed``
+    and the key of those episodes."""
+    settings = EvalSettings(seed=seed, masked=masked)
+    path = evaluate.compare_dir(run, settings, compare) / "results.json"
+    if not path.exists():
+        flags = f" --eval.seed {seed}" * bool(seed) + " --eval.masked" * masked
+        raise FileNotFoundError(
+            f"{path} is missing: evaluate it first, python evaluate.py --checkpoint {run}"
+            f"{flags} --compare {' '.join(compare)}"
+        )
+    res = json.loads(path.read_text())
+    if label not in res["settings"]:
+        raise ValueError(f"{path} has no setting {label!r} (it has {list(res['settings'])})")
+    rec = res["settings"][label]
+    scores = envs.normalized_score(res["env"], np.asarray(rec["returns"], dtype=np.float64))
+    return scores, rec.get("episodes_key", res["episodes_key"])
+
+
+def paired_table(cfg: PairedConfig) -> dict:
+    """Per set and pooled: mean +- SE of each column and of their per-episode difference."""
+    (run_a, lab_a), (run_b, lab_b) = split_column(cfg.a), split_column(cfg.b)
+    rows, diffs, cols = {}, [], ([], [])
+    for s in cfg.sets:
+        x, key_x = column(run_a, lab_a, cfg.compare, s, cfg.masked)
+        y, key_y = column(run_b, lab_b, cfg.compare, s, cfg.masked)
+        if key_x != key_y:
+            raise ValueError(
+                f"set {s}: {cfg.a} and {cfg.b} were evaluated on different episodes "
+                "(episodes_key differs): evaluate both with the same --eval settings"
+            )
+        rows[f"set {s}"] = summary(x, y)
+        diffs.append(x - y)
+        cols[0].append(x), cols[1].append(y)
+    rows["pooled"] = summary(np.concatenate(cols[0]), np.concatenate(cols[1]))
+    return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),
+            "rows": rows}  # fmt: skip
+
+
+def summary(x: np.ndarray, y: np.ndarray) -> dict:
+    d = x - y
+    se = evaluate.standard_error
+    return {"n": len(d), "a": float(x.mean()), "a_se": se(x), "b": float(y.mean()),
+            "b_se": se(y), "diff": float(d.mean()), "diff_se": se(d)}  # fmt: skip
+
+
+def markdown(table: dict) -> str:
+    lines = [f"| episodes | a = {table['a']} | b = {table['b']} | a - b (paired) |",
+             "|---|---|---|---|"]  # fmt: skip
+    for name, r in table["rows"].items():
+        a, b = f"{r['a']:.1f} ± {r['a_se']:.1f}", f"{r['b']:.1f} ± {r['b_se']:.1f}"
+        lines.append(f"| {name} ({r['n']}) | {a} | {b} | {r['diff']:+.1f} ± {r['diff_se']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(cfg: PairedConfig) -> dict:
+    table = paired_table(cfg)
+    print(markdown(table))
+    if cfg.out:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        data.atomic_write_text(cfg.out, json.dumps(table, indent=1))
+    return table
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(PairedConfig))
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"error: {e}")
