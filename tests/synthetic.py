@@ -38,7 +38,8 @@ def linear_episodes(n=40, T=60, obs_dim=4, act_dim=2, seed=0, regimes=(0.0,)):
 
 def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overrides):
     """Randomly initialized tiny RQ-VAE + prior behind the planner's interface."""
-    pr_over = {k: overrides.pop(k, False) for k in ("context_returns", "context_obs")}  # prior's
+    flags = ("context_returns", "context_obs", "context_rewards", "context_step_obs")
+    pr_over = {k: overrides.pop(k, False) for k in flags}  # the prior's
     rq_cfg = rqvae.RQVAEConfig(
         obs_dim=obs_dim,
         act_dim=act_dim,
@@ -52,6 +53,7 @@ def tiny_latent_model(obs_dim, act_dim, macro_len, context_len, depth=2, **overr
         codebook_size=rq_cfg.codebook_size,
         depth=depth,
         context_len=context_len,
+        macro_len=macro_len,
         **{**prior.PRIOR_PRESETS["tiny"], **pr_over},
     )
     return prior.planner_model(rqvae.RQVAE(rq_cfg), prior.build(pr_cfg))

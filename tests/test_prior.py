@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+import data
 import prior
 import rqvae
 from synthetic import tiny_latent_model
@@ -212,6 +213,12 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
         prior.load(model.checkpoint(), expect=tiny(width=64))
 
 
+FIELDS = {"context_returns": [0], "context_obs": [1, 2], "context_rewards": [3, 4, 5],
+          "context_step_obs": [6, 7, 8, 9]}  # fmt: skip
+"""The features of ``seen`` each option reads: ``[G^(L), o, r_1..r_3, o_2, o_3]`` for a
+2-dim observation and L = 3 (``data.seen_features``)."""
+
+
 @pytest.mark.parametrize(
     "flags, feature",
     [
@@ -219,31 +226,36 @@ def test_checkpoint_round_trip_and_mismatch_with_rqvae():
         (dict(context_obs=True), 1),
         (dict(context_returns=True, context_obs=True), 2),
         (dict(context_returns=True, context_obs=True), 0),
+        (dict(context_rewards=True), 4),
+        (dict(context_obs=True, context_step_obs=True), 8),
     ],
 )
 def test_the_prior_reads_only_what_it_saw_of_the_context(flags, feature):
-    """With ``context_returns`` / ``context_obs`` position t+1 reads token t's G^(L) /
-    observation (``seen[..., 0]`` / ``seen[..., 1:]``) for context tokens only: not at pads,
-    not the current token's (masked as in the encoder), never earlier positions; a feature
-    the prior does not read moves nothing."""
+    """Each option reads its own features of ``seen`` (``FIELDS``), and position t+1 reads
+    token t's for context tokens only: not at pads, not the current token's (masked as in
+    the encoder), never earlier positions; a feature the prior does not read moves
+    nothing."""
     torch.manual_seed(0)
-    cfg = tiny(**flags)  # c = 3: tokens 0-2 context, 3 current, 4 next
-    model = prior.build(cfg, torch.zeros(2), torch.full((2,), 2.0), gl_stats=(1.0, 2.0)).eval()
+    cfg = tiny(macro_len=3, **flags)  # c = 3: tokens 0-2 context, 3 current, 4 next
+    stats = dict(gl_stats=(1.0, 2.0), r_stats=(0.5, 2.0))
+    model = prior.build(cfg, torch.zeros(2), torch.full((2,), 2.0), **stats).eval()
     codes, obs = torch.randint(8, (2, 5, 2)), torch.randn(2, 2)
     pad = torch.tensor([[True, False, False, False, False], [False] * 5])
-    seen = torch.randn(2, 5, 3) * 10
-    one = torch.zeros(3)
+    width = data.seen_width(2, 3)
+    seen = torch.randn(2, 5, width) * 10
+    one = torch.zeros(width)
     one[feature] = 5.0
+    read = {f for k, fs in FIELDS.items() if flags.get(k) for f in fs}
     with torch.no_grad():
         base = model(codes, pad, obs, seen)
         moved = lambda t, row=1: model(codes, pad, obs, seen + one * ((torch.arange(5) == t) * (
             torch.arange(2) == row)[:, None])[..., None])  # fmt: skip
-        for f, on in ((0, cfg.context_returns), (1, cfg.context_obs), (2, cfg.context_obs)):
-            other = torch.zeros(3)
+        for f in range(width):
+            other = torch.zeros(width)
             other[f] = 5.0
             changed = not torch.allclose(model(codes, pad, obs, seen + other), base)
-            assert changed == on
-        for t in (3, 4):  # the current and the next token's G^(L) are never read
+            assert changed == (f in read), f
+        for t in (3, 4):  # the current and the next token's are never read
             torch.testing.assert_close(moved(t), base)
         torch.testing.assert_close(moved(0, row=0), base)  # a pad's
         for t in range(3):  # a context token's moves exactly the positions after it
@@ -307,14 +319,21 @@ def test_latent_model_cached_queries_match_full_passes(reads):
 
 def test_latent_model_without_what_it_saw_reads_its_own_reconstruction():
     """A node of a prior that reads ``seen`` but is given none (the benches' calls) uses the
-    decoder's G^(L) and observations of the context codes."""
+    decoder's G^(L) and observations of the context codes, its G^(L) in L equal per-step
+    shares and its later observations on the line to the next token's (the last context
+    token's: to the current observation)."""
     torch.manual_seed(0)
-    kw = dict(obs_dim=2, act_dim=2, macro_len=2, context_len=3, depth=2, codebook_size=8)
-    model = tiny_latent_model(context_returns=True, context_obs=True, **kw)
+    kw = dict(obs_dim=2, act_dim=2, macro_len=3, context_len=3, depth=2, codebook_size=8)
+    flags = dict(context_returns=True, context_obs=True, context_rewards=True,
+                 context_step_obs=True)  # fmt: skip
+    model = tiny_latent_model(**flags, **kw)
     obs, ctx = torch.randn(3, 2), torch.randint(8, (3, 3, 2))
     pad = torch.tensor([[True, False, False], [False] * 3, [True] * 3])
     f = model.rq.fields(model.rq.decode(ctx, pad, obs)[0])
-    own = torch.cat([f["GL"].unsqueeze(-1), f["obs"]], -1)
+    r = f["GL"].unsqueeze(-1).expand(-1, -1, 3) / (1 + 0.99 + 0.99**2)
+    nxt = torch.cat([f["obs"][:, 1:], obs[:, None]], 1)
+    later = [f["obs"] + k / 3 * (nxt - f["obs"]) for k in (1, 2)]
+    own = torch.cat([f["GL"].unsqueeze(-1), f["obs"], r, *later], -1)
     h = lambda seen=None: model.node(obs, ctx, pad, seen)["h"]
     torch.testing.assert_close(h(), h(own))
     assert not torch.allclose(h(), h(own + 3))
