@@ -69,7 +69,8 @@ class PriorConfig:
     its codes (DESIGN.md "The context's rewards"; off: the paper's prior, codes only)."""
     context_step_obs: bool = False
     """Also read each context token's L - 1 real later observations (normalized) beside its
-    first (DESIGN.md "The context's rewards"; off: the paper's prior, codes only)."""
+    first (DESIGN.md "The context's later observations"; off: the paper's prior, codes
+    only)."""
     macro_len: int = 3
     """L (set from the run): the per-step rewards and observations of a context token."""
     action_loss: float = 0.0
@@ -277,8 +278,8 @@ class Prior(nn.Module):
         """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
         ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``,
         ``seen`` ``(B, T', S)`` those tokens' [G^(L), o, r_1..r_L, o_2..o_L] in env units
-        (read with ``context_returns`` / ``context_obs`` / ``context_rewards`` only; required
-        there when a context position is among them).
+        (read with ``context_returns`` / ``context_obs`` / ``context_rewards`` /
+        ``context_step_obs`` only; required there when a context position is among them).
 
         Position t reads the stack of t-1, so with ``first`` (a call from position 0) the
         start vector is prepended and h has ``T'+1`` rows: ``h[:, t]`` predicts the stack at
@@ -291,8 +292,8 @@ class Prior(nn.Module):
             if seen is None:
                 raise ValueError(
                     "this prior reads what the agent saw of its context (context_returns / "
-                    "context_obs / context_rewards): pass seen, the context tokens' [G^(L), "
-                    "o, r_1..r_L, o_2..o_L] in env units (data.seen_features)"
+                    "context_obs / context_rewards / context_step_obs): pass seen, the context "
+                    "tokens' [G^(L), o, r_1..r_L, o_2..o_L] in env units (data.seen_features)"
                 )
             e = e + self.seen_features(seen, pad, start)
         e = torch.where(pad.unsqueeze(-1), self.pad, e)
