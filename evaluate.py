@@ -49,7 +49,8 @@ class EvalConfig:
     compare: tuple[str, ...] = ()
     """Planner settings to run side by side on the same episodes, e.g. tree_depth=0 (or the
     execution, replan_every=1: the first action of each plan only; ``EXECUTION``); ``bc`` is
-    the memoryless reference (a behaviour clone of the run's own data, ``BC``)."""
+    the memoryless reference (a behaviour clone of the run's own data, ``BC``), ``bc=N`` the
+    mean of N such clones (``clone_draws``)."""
     against: str = ""
     """Another run (e.g. a --context-len 1 model): evaluated on the same episodes with its own
     planner and the same --compare settings, with the paired difference per setting."""
@@ -233,6 +234,21 @@ BC_STEPS = 20_000
 """Optimizer steps (batch 256, Adam 1e-3) of the clone: a few passes over 1M transitions."""
 
 
+def clone_draws(label: str) -> int:
+    """How many memoryless clones a ``--compare`` label asks for: ``bc`` one (the run's
+    seed), ``bc=N`` the mean of N clones fitted with seeds ``seed .. seed + N - 1`` on the
+    same data (one clone's score moves by tens of points with its seed on pen POMDP), 0 for
+    a planner setting."""
+    if label == BC:
+        return 1
+    if not label.startswith(BC + "="):
+        return 0
+    n = label.split("=", 1)[1]
+    if not n.isdigit() or int(n) < 1:
+        raise ValueError(f"--compare {label}: give the number of clones, e.g. {BC}=5")
+    return int(n)
+
+
 def policy_episodes(name, regimes, seeds, act, max_steps: int = 0, pomdp: bool = False) -> dict:
     """Episodes of a memoryless policy acting every step, ``act(obs (R, obs_dim)) ->
     actions (R, act_dim)`` (observations masked with ``pomdp``), one per (regime, seed)
@@ -253,22 +269,25 @@ def policy_episodes(name, regimes, seeds, act, max_steps: int = 0, pomdp: bool =
     return {"returns": returns, "lengths": length, "falls": fell, "success": batch.success.copy()}
 
 
-def memoryless_clone(run_dir, steps: int = 0) -> tuple[collect.ClonedPolicy, str]:
+def memoryless_clone(run_dir, steps: int = 0, draw: int = 0) -> tuple[collect.ClonedPolicy, str]:
     """The run's behaviour clone (``collect.fit_clone``: an MLP fitted by MSE to the
     (observation, action) pairs of the run's training episodes, POMDP-masked as the run is)
-    and the SHA-256 of its file. Kept in ``<run>/bc.pt``; refitted when the run's data,
-    seed, ``steps`` (0 = ``BC_STEPS``) or ``collect.py`` changed."""
+    and the SHA-256 of its file. Kept in ``<run>/bc.pt`` (``draw`` d > 0: another clone of
+    the same episodes, fitted with seed ``seed + d``, in ``<run>/bc<d>.pt``); refitted when
+    the run's data, seed, ``steps`` (0 = ``BC_STEPS``) or ``collect.py`` changed."""
     run, steps = Path(run_dir), steps or BC_STEPS
     cfg = config.load_config(run)
     want = {"dataset": cfg.dataset, "data_size": cfg.data_size, "pomdp": cfg.pomdp,
             "seed": cfg.seed, "val_frac": cfg.val_frac, "steps": steps,
             "code": sha256(Path(collect.__file__).read_bytes())}  # fmt: skip
-    f = run / "bc.pt"
+    if draw:
+        want["draw"] = draw
+    f = run / (f"bc{draw}.pt" if draw else "bc.pt")
     ck = torch.load(f, weights_only=True) if f.is_file() else {}
     if ck.get("key") != want:
         print(f"fitting the memoryless clone of {run} ({steps} steps) into {f}")
         train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
-        pi = collect.fit_clone(train_eps, steps, cfg.seed)
+        pi = collect.fit_clone(train_eps, steps, cfg.seed + draw)
         ck = {"key": want, "sizes": [pi.obs_mean.numel(), pi.std.numel()],
               "model": pi.state_dict()}  # fmt: skip
         data.atomic_save(ck, f)
@@ -277,24 +296,38 @@ def memoryless_clone(run_dir, steps: int = 0) -> tuple[collect.ClonedPolicy, str
     return pi.eval(), sha256(f.read_bytes())
 
 
-def evaluate_clone(run: config.Run, slots, seeds, settings: EvalSettings, key, prov) -> dict:
-    """The ``bc`` column: the clone's mean action on the episodes ``slots`` / ``seeds``,
-    reused when the clone, the episodes and the code are the same."""
-    pi, sha = memoryless_clone(run.path)
-    record = {"policy": BC, "clone": sha}
+def evaluate_clone(
+    run: config.Run, slots, seeds, settings: EvalSettings, key, prov, draws: int = 1
+) -> dict:
+    """The ``bc`` column: the clone's mean action on the episodes ``slots`` / ``seeds``
+    (``draws`` > 1: each of that many clones plays every episode, and an episode's return is
+    their mean; ``draw_means`` the clones' own mean scores), reused when the clones, the
+    episodes and the code are the same."""
+    clones = [memoryless_clone(run.path, draw=d) for d in range(draws)]
+    label = BC if draws == 1 else f"{BC}={draws}"
+    record = {"policy": BC, "clone": clones[0][1]}
+    if draws > 1:
+        record = {"policy": BC, "clones": [sha for _, sha in clones]}
     done, stale = cached_result(run.path, key, record, prov)
     if done is not None:
-        print(f"[{BC}] reusing the identical evaluation in {done.pop('file')}")
+        print(f"[{label}] reusing the identical evaluation in {done.pop('file')}")
         return done
     if stale:
-        print(f"[{BC}] {stale}; evaluating again")
+        print(f"[{label}] {stale}; evaluating again")
     t0 = time.time()
-    act = lambda obs: pi(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-    with torch.no_grad():
-        masked = run.cfg.pomdp or settings.masked
-        ep = policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, masked)
+    masked = run.cfg.pomdp or settings.masked
+    eps = []
+    for pi, _ in clones:
+        act = lambda obs, pi=pi: pi(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        with torch.no_grad():
+            eps.append(policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, masked))
+    ep = {k: np.mean([e[k] for e in eps], 0) for k in eps[0]}
     res = episode_record(run.cfg.env, slots, ep, record, prov, time.time() - t0)
-    print(f"[{BC}] mean normalized score {res['mean']:.1f} (the memoryless clone)")
+    if draws > 1:
+        res["draw_means"] = [summarize(run.cfg.env, slots, e["returns"])["mean"] for e in eps]
+    print(f"[{label}] mean normalized score {res['mean']:.1f} (the memoryless clone"
+          + (f"s, each {', '.join(f'{m:.1f}' for m in res['draw_means'])})" if draws > 1
+             else ")"))  # fmt: skip
     return res
 
 
@@ -424,8 +457,9 @@ def evaluate(
                "episodes_key": key, "settings": {}}  # fmt: skip
     prov = provenance(run_dir)
     for label in labels:
-        if label == BC:
-            results["settings"][label] = evaluate_clone(run, slots, seeds, settings, key, prov)
+        if draws := clone_draws(label):
+            clone = evaluate_clone(run, slots, seeds, settings, key, prov, draws)
+            results["settings"][label] = clone
             continue
         pcfg, every = label_settings(base, label, settings.replan_every)
         own = {**key, "replan_every": every}  # this setting's episodes and execution

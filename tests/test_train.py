@@ -163,6 +163,17 @@ def test_the_memoryless_clone_column(tiny_data, tmp_path, monkeypatch):
     np.testing.assert_allclose(
         bc["returns"], evaluate.policy_episodes("hopper", slots, seeds, act, 20)["returns"]
     )
+    # bc=2: each episode's return is the mean of two clones' (seeds s and s + 1), the first
+    # of them the bc column's
+    two = evaluate.evaluate(run, settings, None, ("bc=2",))["settings"]["bc=2"]
+    other, _ = evaluate.memoryless_clone(run, draw=1)
+    act = lambda o: other(torch.as_tensor(o, dtype=torch.float32)).detach().numpy()
+    r1 = evaluate.policy_episodes("hopper", slots, seeds, act, 20)["returns"]
+    assert (run / "bc1.pt").is_file() and not np.allclose(r1, bc["returns"])
+    np.testing.assert_allclose(two["returns"], (np.array(bc["returns"]) + r1) / 2)
+    assert len(two["draw_means"]) == 2
+    with pytest.raises(ValueError, match="number of clones"):
+        evaluate.evaluate(run, settings, None, ("bc=0",))
 
     def boom(*a, **k):
         raise AssertionError("refitted or re-run")
