@@ -11,6 +11,8 @@ names the ``evaluate.py`` command that makes it.
         --compare tree_depth=3 tree_depth=0 bc
     python bench/paired.py --a runs/<A>:tree_depth=3 --b runs/<B>:tree_depth=3 --sets 0 2 3 \
         --compare tree_depth=3 tree_depth=0 bc --out bench/results/paired.json
+    python bench/paired.py --a runs/<A>:tree_depth=3 --b runs/<A>:bc=5 --compare-b bc=5 \
+        --sets 0 2 3
 
 Shapes: ``n`` episodes per set (from the results files).
 """
@@ -38,6 +40,8 @@ class PairedConfig:
     """The column subtracted from it, ``RUN:SETTING`` (e.g. ``runs/<run>:bc``)."""
     compare: tuple[str, ...] = ("tree_depth=3", "tree_depth=0", "bc")
     """The ``--compare`` labels the runs were evaluated with (their results folder)."""
+    compare_b: tuple[str, ...] = ()
+    """The ``--compare`` labels of b's results, where they differ (e.g. ``bc=5``)."""
     sets: tuple[int, ...] = (0,)
     """Episode sets (``--eval.seed``) to pair and pool."""
     masked: bool = False
@@ -78,7 +82,7 @@ def paired_table(cfg: PairedConfig) -> dict:
     rows, diffs, cols = {}, [], ([], [])
     for s in cfg.sets:
         x, key_x = column(run_a, lab_a, cfg.compare, s, cfg.masked)
-        y, key_y = column(run_b, lab_b, cfg.compare, s, cfg.masked)
+        y, key_y = column(run_b, lab_b, cfg.compare_b or cfg.compare, s, cfg.masked)
         if key_x != key_y:
             raise ValueError(
                 f"set {s}: {cfg.a} and {cfg.b} were evaluated on different episodes "

@@ -275,6 +275,16 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     np.testing.assert_allclose(rows["pooled"]["diff_se"], d.std(ddof=1) / np.sqrt(10))
     np.testing.assert_allclose(rows["set 2"]["diff"], d[5:].mean())
     assert "pooled (10)" in capsys.readouterr().out
+    for s in (0, 2):  # b's column from another results folder (--compare-b)
+        src = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=s), compare)
+        dst = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=s), ("bc=3",))
+        res = json.loads((src / "results.json").read_text())
+        res["settings"] = {"bc=3": res["settings"]["bc"]}
+        dst.mkdir(parents=True)
+        (dst / "results.json").write_text(json.dumps(res))
+    cfg3 = paired.PairedConfig(a=cfg.a, b=f"{tmp_path / 'b'}:bc=3", compare=compare,
+                               compare_b=("bc=3",), sets=(0, 2))  # fmt: skip
+    assert paired.main(cfg3)["rows"] == rows
     with pytest.raises(FileNotFoundError, match="--eval.seed 3 --compare tree_depth=3 bc"):
         paired.main(paired.PairedConfig(a=cfg.a, b=cfg.b, compare=compare, sets=(3,)))
     other = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=2), compare)
