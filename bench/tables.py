@@ -105,6 +105,10 @@ class TablesConfig:
     """Episode set (env and planner seeds) of the evaluation."""
     max_steps: int = 0
     """Cut evaluation episodes at this many steps (0 = the env's horizon)."""
+    bc_draws: int = 1
+    """Memoryless clones averaged in the BC column (``evaluate.py --compare bc=N``; one
+    clone's pen POMDP score moved from 5 to 51 with its seed, so several are the fairer
+    reference where a cell's clone is that unstable)."""
     train: bool = True
     """Train the runs that are missing (--no-train: report the runs on disk and list the
     commands of the others)."""
@@ -215,8 +219,9 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
     scores, success, slots, seeds = {}, {}, None, None
     for run in runs:
         # I-TAP (the run's own search depth), H = 0, and on Adroit one sample without search
+        bc = evaluate.BC if cfg.bc_draws <= 1 else f"{evaluate.BC}={cfg.bc_draws}"
         labels = [f"tree_depth={config.load_config(run).planner.tree_depth}", "tree_depth=0",
-                  evaluate.BC] + ([ONE_SAMPLE] if cell.env in envs.ADROIT else [])  # fmt: skip
+                  bc] + ([ONE_SAMPLE] if cell.env in envs.ADROIT else [])  # fmt: skip
         sub = "tables" + (f"/seed{cfg.eval_seed}" if cfg.eval_seed else "")
         res = evaluate.evaluate(run, settings, None, labels, Path(run) / "eval" / sub)
         slots, seeds = np.array(res["slots"]), res["episodes_key"]["seeds"]
@@ -303,7 +308,7 @@ def summary_row(cfg, cell: Cell, ev: dict, m, regime, dataset: float, paper: str
     return row
 
 
-def markdown(rows: list[dict], adroit: bool) -> str:
+def markdown(rows: list[dict], adroit: bool, bc_draws: int = 1) -> str:
     pm = lambda v: f"{v[0]:.1f} ± {v[1]:.1f}"
     cols = ["I-TAP", "H = 0", "BC"] + (["one sample", "expert", "expert, masked"] if adroit else [])
     diffs = ["I-TAP - H = 0", "I-TAP - BC"] + (["I-TAP - expert"] if adroit else [])
@@ -340,7 +345,8 @@ def markdown(rows: list[dict], adroit: bool) -> str:
             f"({seeds} training seed(s)); the paper's numbers are "
             "its own, for reference (a mean row averages its rows above)")  # fmt: skip
     note += ("; BC: the memoryless behaviour clone of the run's own (masked) data, on the "
-             "same episodes (evaluate.BC)")  # fmt: skip
+             "same episodes (evaluate.BC" + (f", the mean of {bc_draws} clone seeds" if
+                                             bc_draws > 1 else "") + ")")  # fmt: skip
     if adroit:
         note += ("; expert: the DAPG policy's mean action on the same episodes, full "
                  "observations (masked: given the POMDP's observations)")  # fmt: skip
@@ -396,6 +402,8 @@ def table_name(cfg: TablesConfig) -> str:
         parts.append(f"{cfg.seeds}seeds")
     if cfg.eval_seed != default.eval_seed:
         parts.append(f"evalseed{cfg.eval_seed}")
+    if cfg.bc_draws > 1:
+        parts.append(f"bc{cfg.bc_draws}")
     return "-".join([cfg.table, *parts])
 
 
@@ -417,7 +425,7 @@ def main(cfg: TablesConfig) -> dict:
     name = table_name(cfg)
     out = Path(cfg.out or Path(cfg.run_dir) / "tables")
     out.mkdir(parents=True, exist_ok=True)
-    md = markdown(rows, cfg.table == "adroit")
+    md = markdown(rows, cfg.table == "adroit", cfg.bc_draws)
     if todo:  # --no-train: the cells on disk, and the commands of the others
         md += "\n\nnot run yet:\n\n```bash\n" + "\n".join(todo) + "\n```"
     data.atomic_write_text(

@@ -126,18 +126,24 @@ def test_tables_reuse_runs_and_evaluations(tiny_run, capsys, monkeypatch):
     assert md.count("\n| medium |") == 4 and "81.94 ± 2.14" in md
     assert (runs / "tables/noise-hopper-medium.png").is_file()
     assert (runs / "tables/extrapolation-hopper-medium.md").is_file()  # its own file
+    two = t.main(t.TablesConfig("noise", **cfg, bc_draws=2))  # BC: the mean of two clones
+    res = json.loads((tiny_run / "eval/tables/results.json").read_text())
+    bc2 = envs.normalized_score("hopper", np.array(res["settings"]["bc=2"]["returns"]))
+    assert two["rows"][0]["BC"][0] == pytest.approx(bc2[slots == 0.0].mean())
+    assert "mean of 2 clone seeds" in (runs / "tables/noise-hopper-medium-bc2.md").read_text()
     names = [
         t.table_name(t.TablesConfig(table, **kw))
         for table, kw in [
             ("noise", {}),
             ("noise", {"datasets": ("medium",), "seeds": 3}),
             ("noise", {"seed": 1}),
+            ("noise", {"bc_draws": 5}),
             ("adroit", {}),
             ("adroit", {"tasks": ("pen",), "settings": ("cloned",)}),
         ]
     ]
-    assert names == ["noise-hopper", "noise-hopper-medium-3seeds", "noise-hopper-seed1", "adroit",
-                     "adroit-pen-cloned"]  # fmt: skip
+    assert names == ["noise-hopper", "noise-hopper-medium-3seeds", "noise-hopper-seed1",
+                     "noise-hopper-bc5", "adroit", "adroit-pen-cloned"]  # fmt: skip
 
 
 def test_tables_finish_an_interrupted_run_instead_of_starting_anew(
