@@ -121,6 +121,7 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluate, "decide", lambda run, hist, live, t, *a: (
         seen.append(hist.obs[live, t].copy()), decide(run, hist, live, t, *a))[1])  # fmt: skip
     settings = config.EvalSettings(episodes=2, max_steps=6, masked=True)
+    monkeypatch.setattr(evaluate, "BC_STEPS", 50)  # the BC column's clone, quickly
     out = evaluate.evaluate(run, settings, compare=["tree_depth=0", evaluate.BC])
     mask = list(envs.get_spec("pen").pomdp_mask)
     assert seen and all((o[:, mask] == 0).all() for o in seen)
