@@ -15,7 +15,8 @@ in-context planner has nothing to infer that the current observation does not sa
 Shapes: ``k`` history steps, ``R`` episodes, ``o`` / ``a`` observation / action sizes;
 features ``o + k (o + a + 1)``.
 
-Writes ``<run>/eval/history_clone[_no_rewards][_block<n>][_obs<n>][_set<s>]/results.{json,md}``.
+Writes ``<run>/eval/history_clone[_no_rewards][_block<n>][_obs<n>][_set<s>][_draw<d>]/``
+``results.{json,md}``.
 """
 
 import dataclasses
@@ -56,6 +57,10 @@ class HistoryConfig:
     observation, what ``--prior.context-obs`` gives the prior; 1: every step's), to tell
     whether the per-step rewards need the per-step observations beside them."""
     eval_seed: int = 0
+    clone_draw: int = 0
+    """Fit both clones with seed ``seed + clone_draw`` on the same episodes (the memoryless
+    one is then ``evaluate.py --compare bc=N``'s clone ``clone_draw``): one clone's score
+    moves by tens of points with its seed on pen POMDP."""
     steps: int = evaluate.BC_STEPS
     threads: int = 1
 
@@ -143,7 +148,7 @@ def main(args: HistoryConfig) -> dict:
     for label, k in (("memoryless", 0), (name, args.history)):
         block, ob = (args.reward_block, args.obs_block) if k else (1, 1)
         x = history_episodes(train_eps, k, block, ob)
-        pi = collect.fit_clone(x, args.steps, cfg.seed).eval()
+        pi = collect.fit_clone(x, args.steps, cfg.seed + args.clone_draw).eval()
         returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards, block, ob)
         scores[label] = envs.normalized_score(cfg.env, returns)
         print(f"[{label}] mean normalized score {scores[label].mean():.1f}")
@@ -151,7 +156,8 @@ def main(args: HistoryConfig) -> dict:
     d = y - x
     md = [f"# History clone: {args.checkpoint}", "",
           f"{args.episodes} paired episodes (set {args.eval_seed}), {args.steps} Adam steps "
-          f"per clone, POMDP {cfg.pomdp}.", "", "| clone | score | vs memoryless |",
+          f"per clone (seed {cfg.seed + args.clone_draw}), POMDP {cfg.pomdp}.", "",
+          "| clone | score | vs memoryless |",
           "|---|---|---|", f"| {a} | {x.mean():.1f} ± {evaluate.standard_error(x):.1f} | |",
           f"| {b} | {y.mean():.1f} ± {evaluate.standard_error(y):.1f} | "
           f"{d.mean():+.1f} ± {evaluate.standard_error(d):.1f} |"]  # fmt: skip
@@ -160,9 +166,11 @@ def main(args: HistoryConfig) -> dict:
     tag = ("" if args.rewards else "_no_rewards") + (
         f"_block{args.reward_block}" if args.reward_block > 1 else "") + (
         f"_obs{args.obs_block}" if args.obs_block > 1 else "") + (
-        f"_set{args.eval_seed}" if args.eval_seed else "")  # fmt: skip
+        f"_set{args.eval_seed}" if args.eval_seed else "") + (
+        f"_draw{args.clone_draw}" if args.clone_draw else "")  # fmt: skip
     out = Path(args.checkpoint) / "eval" / ("history_clone" + tag)
     res = {"seeds": seeds, "history": args.history, "steps": args.steps, "rewards": args.rewards,
+           "clone_seed": cfg.seed + args.clone_draw,
            "reward_block": args.reward_block, "obs_block": args.obs_block,
            "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
     data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))

@@ -143,6 +143,8 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     blind = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20, rewards=False))
     assert blind["scores"]["memoryless"] == res["scores"]["memoryless"]  # it never saw rewards
     assert (run / "eval/history_clone_no_rewards/results.md").is_file()
+    other = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20, clone_draw=1))
+    assert other["clone_seed"] == 1 and (run / "eval/history_clone_draw1/results.json").is_file()
     again = evaluate.evaluate(run, settings, compare=["tree_depth=0"])  # beside its results
     assert all(v["returns"] == out["settings"][k]["returns"] for k, v in again["settings"].items())
     assert all(len(v) == 2 and np.isfinite(v).all() for v in res["scores"].values())
