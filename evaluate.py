@@ -234,6 +234,11 @@ BC_STEPS = 20_000
 """Optimizer steps (batch 256, Adam 1e-3) of the clone: a few passes over 1M transitions."""
 
 
+def clone_label(draws: int) -> str:
+    """The ``--compare`` label of the mean of ``draws`` clones (``clone_draws``' inverse)."""
+    return BC if draws <= 1 else f"{BC}={draws}"
+
+
 def clone_draws(label: str) -> int:
     """How many memoryless clones a ``--compare`` label asks for: ``bc`` one (the run's
     seed), ``bc=N`` the mean of N clones fitted with seeds ``seed .. seed + N - 1`` on the
@@ -304,10 +309,9 @@ def evaluate_clone(
     their mean; ``draw_means`` the clones' own mean scores), reused when the clones, the
     episodes and the code are the same."""
     clones = [memoryless_clone(run.path, draw=d) for d in range(draws)]
-    label = BC if draws == 1 else f"{BC}={draws}"
-    record = {"policy": BC, "clone": clones[0][1]}
-    if draws > 1:
-        record = {"policy": BC, "clones": [sha for _, sha in clones]}
+    label = clone_label(draws)
+    record = {"policy": BC, "clone": clones[0][1]} if draws == 1 else {
+        "policy": BC, "clones": [sha for _, sha in clones]}  # fmt: skip
     done, stale = cached_result(run.path, key, record, prov)
     if done is not None:
         print(f"[{label}] reusing the identical evaluation in {done.pop('file')}")

@@ -139,6 +139,7 @@ def main(args: HistoryConfig) -> dict:
             raise ValueError(f"{flag} {n}: give a block of 1 step or more")
     train_eps, _ = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
     seeds = evaluate.episode_seeds(args.eval_seed, args.episodes)
+    clone_seed = cfg.seed + args.clone_draw
     scores = {}
     if not args.rewards:  # the past rewards read as zeros, in training and in the rollout
         train_eps = [dataclasses.replace(e, rewards=np.zeros_like(e.rewards)) for e in train_eps]
@@ -148,7 +149,7 @@ def main(args: HistoryConfig) -> dict:
     for label, k in (("memoryless", 0), (name, args.history)):
         block, ob = (args.reward_block, args.obs_block) if k else (1, 1)
         x = history_episodes(train_eps, k, block, ob)
-        pi = collect.fit_clone(x, args.steps, cfg.seed + args.clone_draw).eval()
+        pi = collect.fit_clone(x, args.steps, clone_seed).eval()
         returns = rollout(cfg.env, pi, seeds, k, cfg.pomdp, args.rewards, block, ob)
         scores[label] = envs.normalized_score(cfg.env, returns)
         print(f"[{label}] mean normalized score {scores[label].mean():.1f}")
@@ -156,7 +157,7 @@ def main(args: HistoryConfig) -> dict:
     d = y - x
     md = [f"# History clone: {args.checkpoint}", "",
           f"{args.episodes} paired episodes (set {args.eval_seed}), {args.steps} Adam steps "
-          f"per clone (seed {cfg.seed + args.clone_draw}), POMDP {cfg.pomdp}.", "",
+          f"per clone (seed {clone_seed}), POMDP {cfg.pomdp}.", "",
           "| clone | score | vs memoryless |",
           "|---|---|---|", f"| {a} | {x.mean():.1f} ± {evaluate.standard_error(x):.1f} | |",
           f"| {b} | {y.mean():.1f} ± {evaluate.standard_error(y):.1f} | "
@@ -170,7 +171,7 @@ def main(args: HistoryConfig) -> dict:
         f"_draw{args.clone_draw}" if args.clone_draw else "")  # fmt: skip
     out = Path(args.checkpoint) / "eval" / ("history_clone" + tag)
     res = {"seeds": seeds, "history": args.history, "steps": args.steps, "rewards": args.rewards,
-           "clone_seed": cfg.seed + args.clone_draw,
+           "clone_seed": clone_seed,
            "reward_block": args.reward_block, "obs_block": args.obs_block,
            "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
     data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))

@@ -79,7 +79,7 @@ def column(run: str, label: str, compare, seed: int, masked: bool) -> tuple[np.n
 def paired_table(cfg: PairedConfig) -> dict:
     """Per set and pooled: mean +- SE of each column and of their per-episode difference."""
     (run_a, lab_a), (run_b, lab_b) = split_column(cfg.a), split_column(cfg.b)
-    rows, diffs, cols = {}, [], ([], [])
+    rows, cols = {}, ([], [])
     for s in cfg.sets:
         x, key_x = column(run_a, lab_a, cfg.compare, s, cfg.masked)
         y, key_y = column(run_b, lab_b, cfg.compare_b or cfg.compare, s, cfg.masked)
@@ -89,7 +89,6 @@ def paired_table(cfg: PairedConfig) -> dict:
                 "(episodes_key differs): evaluate both with the same --eval settings"
             )
         rows[f"set {s}"] = summary(x, y)
-        diffs.append(x - y)
         cols[0].append(x), cols[1].append(y)
     rows["pooled"] = summary(np.concatenate(cols[0]), np.concatenate(cols[1]))
     return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),

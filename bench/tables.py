@@ -219,9 +219,9 @@ def evaluate_cell(cfg: TablesConfig, cell: Cell, runs: list[Path]) -> dict:
     scores, success, slots, seeds = {}, {}, None, None
     for run in runs:
         # I-TAP (the run's own search depth), H = 0, and on Adroit one sample without search
-        bc = evaluate.BC if cfg.bc_draws <= 1 else f"{evaluate.BC}={cfg.bc_draws}"
         labels = [f"tree_depth={config.load_config(run).planner.tree_depth}", "tree_depth=0",
-                  bc] + ([ONE_SAMPLE] if cell.env in envs.ADROIT else [])  # fmt: skip
+                  evaluate.clone_label(cfg.bc_draws)]  # fmt: skip
+        labels += [ONE_SAMPLE] if cell.env in envs.ADROIT else []
         sub = "tables" + (f"/seed{cfg.eval_seed}" if cfg.eval_seed else "")
         res = evaluate.evaluate(run, settings, None, labels, Path(run) / "eval" / sub)
         slots, seeds = np.array(res["slots"]), res["episodes_key"]["seeds"]
