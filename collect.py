@@ -509,7 +509,11 @@ def write_datasets(cfg: CollectConfig, parts: dict, algorithm: str) -> dict:
 
 def dataset_report(name: str, episodes: list[data.Episode], command: str) -> dict:
     """Per regime: episodes, transitions, and the normalized return of the whole episodes
-    (an episode cut short by ``--size`` would understate its policy's return)."""
+    (an episode cut short by ``--size`` would understate its policy's return); and
+    ``score_horizon_*``, the return of their first ``max_steps`` steps only: what the data's
+    behaviour scores in an evaluation episode, the number an agent is compared with. The two
+    differ only where the data holds episodes longer than the env's horizon (door's human
+    demonstrations run 222-299 steps, its evaluation 200)."""
     out = {"command": command, "regimes": {}}
     T = envs.get_spec(name).max_steps
     for r in sorted({ep.regime for ep in episodes}):
@@ -518,29 +522,52 @@ def dataset_report(name: str, episodes: list[data.Episode], command: str) -> dic
         if name in envs.ADROIT:  # whole episodes, of the env's horizon or a demo's own length
             whole = eps
         score = envs.normalized_score(name, [ep.rewards.sum() for ep in whole])
+        horizon = envs.normalized_score(name, [ep.rewards[:T].sum() for ep in whole])
         out["regimes"][str(r)] = {
             "episodes": len(eps),
             "transitions": int(sum(len(ep) for ep in eps)),
             "score_mean": float(score.mean()),
             "score_std": float(score.std()),
+            "score_horizon_mean": float(horizon.mean()),
+            "score_horizon_std": float(horizon.std()),
             "success": float(np.mean([ep.success for ep in eps])),  # NaN: not recorded
         }
     return out
 
 
 def markdown_report(name: str, report: dict) -> str:
+    T = envs.get_spec(name).max_steps
     lines = [
-        "| dataset | regime | episodes | transitions | normalized return | success |",
-        "|---|---|---|---|---|---|",
+        "| dataset | regime | episodes | transitions | normalized return | its first "
+        f"{T} steps (the evaluation's horizon) | success |",
+        "|---|---|---|---|---|---|---|",
     ]
     for d, rep in report.items():
         for r, s in rep["regimes"].items():
             success = "—" if np.isnan(s["success"]) else f"{s['success']:.2f}"
             lines.append(
                 f"| {name}-{d} | {r} | {s['episodes']} | {s['transitions']} | "
-                f"{s['score_mean']:.1f} ± {s['score_std']:.1f} | {success} |"
+                f"{s['score_mean']:.1f} ± {s['score_std']:.1f} | "
+                f"{s['score_horizon_mean']:.1f} ± {s['score_horizon_std']:.1f} | {success} |"
             )
     return "\n".join(lines)
+
+
+def dataset_stats(env: str, dataset: str, size: int, data_dir: str) -> dict | None:
+    """A dataset's ``stats.json`` (``dataset_report``), None when the dataset is not on disk.
+    One written before a field of the report existed is recomputed from the episodes and
+    rewritten, so a reader never sees a report older than this code."""
+    path = Path(data_dir) / data.local_id(env, dataset, size) / "stats.json"
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text())
+    if any("score_horizon_mean" not in r for r in report["regimes"].values()):
+        episodes = data.load_dataset(dataset, env, data_dir, size)
+        new = dataset_report(env, episodes, report.get("command", ""))
+        for r, row in report["regimes"].items():  # what the file knew stays (success flags)
+            report["regimes"][r] = {**new["regimes"][r], **row}
+        data.atomic_write_text(path, json.dumps(report, indent=1))
+    return report
 
 
 def main(cfg: CollectConfig) -> None:

@@ -30,6 +30,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import collect  # noqa: E402
 import config  # noqa: E402
 import data  # noqa: E402
 import envs  # noqa: E402
@@ -83,12 +84,12 @@ def changes(cfg: config.TrainConfig) -> str:
 
 
 def dataset_score(cfg: config.TrainConfig, data_dir: str) -> float:
-    """The dataset's mean normalized score over its regimes (nan without its stats.json)."""
-    stats = Path(data_dir) / data.local_id(cfg.env, cfg.dataset, cfg.data_size) / "stats.json"
-    if not stats.is_file():
+    """The dataset's mean normalized score over its regimes, over the evaluation's horizon
+    (``collect.dataset_report``; nan when the dataset is not on disk)."""
+    stats = collect.dataset_stats(cfg.env, cfg.dataset, cfg.data_size, data_dir)
+    if stats is None:
         return float("nan")
-    regimes = json.loads(stats.read_text())["regimes"].values()
-    return float(np.mean([r["score_mean"] for r in regimes]))
+    return float(np.mean([r["score_horizon_mean"] for r in stats["regimes"].values()]))
 
 
 def point(run: Path, cc: CurveConfig) -> dict:

@@ -62,6 +62,24 @@ def test_expert_cloned_and_human_datasets_read_back_as_their_statistics(door_dat
         assert 0.0 <= row["success"] <= 1.0
         score = envs.normalized_score("door", [e.rewards.sum() for e in eps]).mean()
         assert abs(score - row["score_mean"]) < 1e-3
+        # scored over the evaluation's 200 steps, what the data's behaviour gets in an episode
+        first = envs.normalized_score("door", [e.rewards[:200].sum() for e in eps]).mean()
+        assert abs(first - row["score_horizon_mean"]) < 1e-3
+    human = report["human"]["regimes"]["0.0"]  # demonstrations run past the horizon, door open
+    assert human["score_horizon_mean"] < human["score_mean"] - 1.0
+    expert = report["expert"]["regimes"]["0.0"]
+    assert expert["score_horizon_mean"] == pytest.approx(expert["score_mean"])
+    # a stats.json from before the horizon score is recomputed from the episodes, not trusted
+    path = Path(cfg.data_dir) / data.local_id("door", "human", cfg.size) / "stats.json"
+    old = json.loads(path.read_text())
+    for r in old["regimes"].values():
+        del r["score_horizon_mean"]
+    path.write_text(json.dumps(old))
+    again = collect.dataset_stats("door", "human", cfg.size, cfg.data_dir)["regimes"]["0.0"]
+    assert again["score_horizon_mean"] == pytest.approx(human["score_horizon_mean"])
+    assert again["success"] == human["success"]  # what the file knew is kept
+    assert "score_horizon_mean" in path.read_text()
+    assert collect.dataset_stats("door", "human", 123, cfg.data_dir) is None
     expert = data.load_dataset("expert", "door", cfg.data_dir, cfg.size)
     assert len(expert) == 2 and all(len(e) == 200 for e in expert)  # the v1 horizon
     cloned = data.load_dataset("cloned", "door", cfg.data_dir, cfg.size)
@@ -205,7 +223,9 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     assert row["I-TAP - expert"][0] == pytest.approx(gap)
     # a POMDP cell also has the expert given the masked observations: other actions
     assert row["expert, masked"][0] != pytest.approx(row["expert"][0])
-    assert row["dataset"] == pytest.approx(report["expert"]["regimes"]["0.0"]["score_mean"])
+    assert row["dataset"] == pytest.approx(
+        report["expert"]["regimes"]["0.0"]["score_horizon_mean"]
+    )
     assert row["paper"] == "95.05 ± 3.12"
     again = t.main(t.TablesConfig("adroit", **kw, train=False))["rows"]  # reused, not retrained
     assert again == [row] and len(list(tmp_path.glob("door__*"))) == 1
