@@ -109,9 +109,18 @@ def seen_features(layout: TokenLayout, tokens, rewards, step_obs):
     return np.concatenate(parts, -1).astype(tokens.dtype)
 
 
+def seen_slices(obs_dim: int, L: int) -> dict:
+    """Where ``seen_features`` puts each field on its last axis, the one home of its layout:
+    ``GL`` (1), ``obs`` (obs_dim), ``rewards`` (L) and ``later`` ((L - 1) obs_dim, the later
+    observations flattened) -> slices."""
+    o, r = 1 + obs_dim, 1 + obs_dim + L
+    return {"GL": slice(0, 1), "obs": slice(1, o), "rewards": slice(o, r),
+            "later": slice(r, r + (L - 1) * obs_dim)}  # fmt: skip
+
+
 def seen_width(obs_dim: int, L: int) -> int:
     """The features of ``seen_features``: ``1 + obs_dim + L + (L - 1) obs_dim``."""
-    return 1 + obs_dim + L + (L - 1) * obs_dim
+    return seen_slices(obs_dim, L)["later"].stop
 
 
 def spread_return(GL, L: int, gamma: float):

@@ -191,10 +191,10 @@ def seen_of_stack(GL, obs, next_obs, width: int, cfg: PlannerConfig) -> torch.Te
     # real ones only for the context before the root)
     later = data.between(obs, next_obs, L).flatten(-2)
     full = torch.cat([GL.unsqueeze(-1), obs, data.spread_return(GL, L, cfg.gamma), later], -1)
-    o = obs.shape[-1]
-    if width not in (1 + o, 1 + o + L, full.shape[-1]):
+    at = data.seen_slices(obs.shape[-1], L)
+    if width not in (at["obs"].stop, at["rewards"].stop, at["later"].stop):
         raise ValueError(f"seen has {width} features, not 1 + obs_dim (+ L (+ (L-1) obs_dim)) "
-                         f"with obs_dim = {o}, L = {L}")  # fmt: skip
+                         f"with obs_dim = {obs.shape[-1]}, L = {L}")  # fmt: skip
     return full[..., :width]
 
 

@@ -259,16 +259,15 @@ class Prior(nn.Module):
         every position)."""
         pos = start + torch.arange(pad.shape[1], device=pad.device)
         known = (~pad & (pos < self.cfg.context_len)).unsqueeze(-1)
-        x = []
+        x, at = [], data.seen_slices(self.cfg.obs_dim, self.cfg.macro_len)
         if self.cfg.context_returns:
-            x.append((symlog(seen[..., :1]) - self.gl_stats[0]) / self.gl_stats[1])
-        o_end, r_end = 1 + self.cfg.obs_dim, 1 + self.cfg.obs_dim + self.cfg.macro_len
+            x.append((symlog(seen[..., at["GL"]]) - self.gl_stats[0]) / self.gl_stats[1])
         if self.cfg.context_obs:
-            x.append((seen[..., 1:o_end] - self.obs_mean) / self.obs_std)
+            x.append((seen[..., at["obs"]] - self.obs_mean) / self.obs_std)
         if self.cfg.context_rewards:
-            x.append((symlog(seen[..., o_end:r_end]) - self.r_stats[0]) / self.r_stats[1])
+            x.append((symlog(seen[..., at["rewards"]]) - self.r_stats[0]) / self.r_stats[1])
         if self.cfg.context_step_obs:
-            later = seen[..., r_end:].unflatten(-1, (-1, self.cfg.obs_dim))
+            later = seen[..., at["later"]].unflatten(-1, (-1, self.cfg.obs_dim))
             x.append(((later - self.obs_mean) / self.obs_std).flatten(-2))
         return self.seen_emb(torch.where(known, torch.cat(x, -1), 0.0)) * known
 
