@@ -256,14 +256,13 @@ def mean_se(x: np.ndarray) -> tuple[float, float]:
 
 
 def dataset_scores(cell: Cell, cfg: TablesConfig) -> dict:
-    """The dataset's own mean normalized score per regime (``{}`` without its stats.json)."""
+    """The dataset's own mean normalized score per regime over the evaluation's horizon
+    (``collect.dataset_report``; ``{}`` when the dataset is not on disk)."""
     size = train.parse(cell.train_args(cfg, cfg.seed)).data_size
-    dataset = cell.name.removesuffix("-pomdp")
-    stats = Path(cfg.data_dir) / data.local_id(cell.env, dataset, size) / "stats.json"
-    if not stats.is_file():
+    stats = collect.dataset_stats(cell.env, cell.name.removesuffix("-pomdp"), size, cfg.data_dir)
+    if stats is None:
         return {}
-    per = json.loads(stats.read_text())["regimes"]
-    return {float(r): v["score_mean"] for r, v in per.items()}
+    return {float(r): v["score_horizon_mean"] for r, v in stats["regimes"].items()}
 
 
 def rows_of(cfg: TablesConfig, cell: Cell, ev: dict) -> list[dict]:
@@ -343,7 +342,8 @@ def markdown(rows: list[dict], adroit: bool, bc_draws: int = 1) -> str:
     n = {r["episodes"] for r in rows}
     note = (f"\nmean ± SE over {'/'.join(map(str, sorted(n)))} paired episodes per row "
             f"({seeds} training seed(s)); the paper's numbers are "
-            "its own, for reference (a mean row averages its rows above)")  # fmt: skip
+            "its own, for reference (a mean row averages its rows above); dataset: the "
+            "data's episodes scored over their steps up to the evaluation's horizon")  # fmt: skip
     note += ("; BC: the memoryless behaviour clone of the run's own (masked) data, on the "
              "same episodes (evaluate.BC" + (f", the mean of {bc_draws} clone seeds" if
                                              bc_draws > 1 else "") + ")")  # fmt: skip

@@ -223,10 +223,15 @@ def test_adroit_table_trains_the_missing_cell_and_reports_success(door_data, tmp
     assert row["I-TAP - expert"][0] == pytest.approx(gap)
     # a POMDP cell also has the expert given the masked observations: other actions
     assert row["expert, masked"][0] != pytest.approx(row["expert"][0])
-    assert row["dataset"] == pytest.approx(
-        report["expert"]["regimes"]["0.0"]["score_horizon_mean"]
-    )
+    assert row["dataset"] == pytest.approx(report["expert"]["regimes"]["0.0"]["score_horizon_mean"])
     assert row["paper"] == "95.05 ± 3.12"
+    # the dataset column is the data's score over the evaluation's horizon, not whole episodes
+    (cloned,) = t.cells(t.TablesConfig("adroit", **{**kw, "settings": ("cloned",)}))
+    want = report["cloned"]["regimes"]["0.0"]
+    assert t.dataset_scores(cloned, t.TablesConfig("adroit", **kw)) == {
+        0.0: pytest.approx(want["score_horizon_mean"])
+    }
+    assert want["score_horizon_mean"] != pytest.approx(want["score_mean"])
     again = t.main(t.TablesConfig("adroit", **kw, train=False))["rows"]  # reused, not retrained
     assert again == [row] and len(list(tmp_path.glob("door__*"))) == 1
     # the context probe's hidden variable on a POMDP run: the masked channels, unmasked
