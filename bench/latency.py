@@ -1,6 +1,6 @@
 """Decision latency of the planner (Sec. 4.3, "Decision Time vs Context Length").
 
-    python bench/latency.py [--repeats 5] [--out bench/results]
+    python bench/latency.py [--repeats 5] [--out bench/results] [--profile]
 
 Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper's search
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
@@ -99,6 +99,28 @@ def breakdown(model, cfg, c, repeats) -> dict:
     return out
 
 
+def op_profile(model, cfg, c, decisions: int = 10, top: int = 12) -> list[dict]:
+    """The top aten operators by self CPU time over ``decisions`` decisions (R = 1): ms and
+    calls per decision, share of the self time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    obs, ctx, pad, gens = roots(1, c)
+    mcts.plan(model, obs, ctx, pad, cfg, gens)  # warm-up
+    with profile(activities=[ProfilerActivity.CPU]) as p:
+        for _ in range(decisions):
+            mcts.plan(model, obs, ctx, pad, cfg, gens)
+    events = sorted(p.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in events)
+    rows = [{"op": e.key, "ms": e.self_cpu_time_total / 1e3 / decisions,
+             "calls": e.count / decisions, "share": e.self_cpu_time_total / total}
+            for e in events[:top]]  # fmt: skip
+    print(f"top operators, self CPU time per decision ({decisions} decisions, profiled)")
+    print("| operator | ms | calls | share |\n|---|---|---|---|")
+    for r in rows:
+        print(f"| `{r['op']}` | {r['ms']:.2f} | {r['calls']:.0f} | {100 * r['share']:.0f} % |")
+    return rows
+
+
 @dataclass
 class LatencyConfig:
     repeats: int = 5
@@ -107,6 +129,8 @@ class LatencyConfig:
     """Folder for latency.json and latency.png."""
     threads: int = 0
     """torch threads (0 = torch's default; 1 when another job shares the cores)."""
+    profile: bool = False
+    """Also profile 10 decisions at C = 6, M = 16, H = 3 and print the top operators."""
 
 
 def main(args: LatencyConfig):
@@ -143,6 +167,7 @@ def main(args: LatencyConfig):
     print("C=6, M=16, H=3, R=1, ms per decision by call: "
           + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip
     result = {
+        "profile": op_profile(model, cfg, 6) if args.profile else [],
         "threads": torch.get_num_threads(),
         "breakdown_ms": parts,
         "preset": "cpu",

@@ -250,6 +250,9 @@ def test_latency_breakdown_times_every_planner_call():
     calls = {"node", "sample", "current_return", "sample_outcomes", "decode_next"}
     assert calls | {"macro_action", "other"} == set(parts)
     assert all(parts[k] > 0 for k in calls)
+    ops = lat.op_profile(lat.models(2), cfg, 2, decisions=1, top=5)
+    assert len(ops) == 5 and all(r["ms"] > 0 and r["calls"] >= 1 for r in ops)
+    assert sum(r["share"] for r in ops) <= 1.0 + 1e-9
 
 
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
