@@ -1,13 +1,16 @@
 """Decision latency of the planner (Sec. 4.3, "Decision Time vs Context Length").
 
     python bench/latency.py [--repeats 5] [--out bench/results] [--profile]
+    python bench/latency.py --cell-only --repeats 30 --threads 1 [--width 16]
 
 Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper's search
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
 C in {1, 3, 6, 12} and tree depth H in {1, 2, 3} for 16 and 32 root candidates, and decisions
 per second with R = 1 and R = 20 roots planned in one batched call, with the split between
 tree construction (model calls) and search (compiled loops), and at C = 6, M = 16, H = 3 the
-time in each ``PlannerModel`` call (``breakdown_ms``). Writes latency.json and latency.png.
+time in each ``PlannerModel`` call (``breakdown_ms``). Writes latency.json and latency.png
+(``latency_w<width>.*`` with ``--width``; ``--cell-only``: that cell alone, each of its single
+decisions in order, their median and minimum, ``latency[_w<width>]_cell.json``).
 """
 
 import collections
@@ -27,17 +30,18 @@ import prior  # noqa: E402
 import rqvae  # noqa: E402
 
 
-def models(context_len: int):
+def models(context_len: int, width: int = 0):
+    """The ``cpu`` preset's RQ-VAE and prior at Hopper's sizes, randomly initialized; ``width``
+    > 0 replaces both models' width (and the code size) and keeps every other size: the same
+    operators on smaller matrices, to tell the per-operator cost from the arithmetic."""
     torch.manual_seed(0)
-    rq_cfg = rqvae.RQVAEConfig(
-        obs_dim=11, act_dim=3, context_len=context_len, **rqvae.RQVAE_PRESETS["cpu"]
-    )
+    rq_kw, pr_kw = dict(rqvae.RQVAE_PRESETS["cpu"]), dict(prior.PRIOR_PRESETS["cpu"])
+    if width:
+        rq_kw.update(width=width, code_dim=width)
+        pr_kw.update(width=width)
+    rq_cfg = rqvae.RQVAEConfig(obs_dim=11, act_dim=3, context_len=context_len, **rq_kw)
     pr_cfg = prior.PriorConfig(
-        obs_dim=11,
-        codebook_size=rq_cfg.codebook_size,
-        depth=1,
-        context_len=context_len,
-        **prior.PRIOR_PRESETS["cpu"],
+        obs_dim=11, codebook_size=rq_cfg.codebook_size, depth=1, context_len=context_len, **pr_kw
     )
     return prior.planner_model(rqvae.RQVAE(rq_cfg), prior.build(pr_cfg))
 
@@ -64,6 +68,20 @@ def time_decision(model, cfg, R, c, repeats):
         t3 = time.perf_counter()
         total, build, search = total + t1 - t0, build + t2 - t1, search + t3 - t2
     return total / repeats, build / repeats, search / repeats
+
+
+def single_decisions(model, cfg, c, repeats) -> list[float]:
+    """Seconds of each of ``repeats`` single decisions (R = 1) after two warm-ups, in order:
+    a shared machine's speed moves in phases, which the series shows and a mean hides."""
+    obs, ctx, pad, gens = roots(1, c)
+    for _ in range(2):
+        mcts.plan(model, obs, ctx, pad, cfg, gens)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        mcts.plan(model, obs, ctx, pad, cfg, gens)
+        times.append(time.perf_counter() - t)
+    return times
 
 
 class Timed:
@@ -131,6 +149,12 @@ class LatencyConfig:
     """torch threads (0 = torch's default; 1 when another job shares the cores)."""
     profile: bool = False
     """Also profile 10 decisions at C = 6, M = 16, H = 3 and print the top operators."""
+    width: int = 0
+    """Both models' width (0 = the ``cpu`` preset's 128). A small one (e.g. 16: about 1 % of
+    the arithmetic, the same operators) measures what a decision costs without its matmuls."""
+    cell_only: bool = False
+    """Only the C = 6, M = 16, H = 3 cell (median of ``--repeats`` decisions) and its
+    breakdown, not the whole grid, R = 20 or the plot."""
 
 
 def main(args: LatencyConfig):
@@ -139,10 +163,13 @@ def main(args: LatencyConfig):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
+    name = "latency" + (f"_w{args.width}" if args.width else "")
+    if args.cell_only:
+        return cell(args, base, out / f"{name}_cell.json")
     rows = []
     for M in (16, 32):
         for C in (1, 3, 6, 12):
-            model = models(C)
+            model = models(C, args.width)
             for H in (1, 2, 3):
                 cfg = mcts.PlannerConfig(**{**base.__dict__, "n_coarse": M, "tree_depth": H})
                 t, b, s = time_decision(model, cfg, 1, C, args.repeats)
@@ -153,7 +180,7 @@ def main(args: LatencyConfig):
                     f"M={M:2d} C={C:2d} H={H}: {t * 1000:6.1f} ms per decision "
                     f"(tree {b * 1000:.1f} ms, search {s * 1000:.1f} ms)"
                 )
-    model = models(6)
+    model = models(6, args.width)
     cfg = mcts.PlannerConfig(**base.__dict__)
     throughput = {}
     for R in (1, 20):
@@ -171,17 +198,33 @@ def main(args: LatencyConfig):
         "threads": torch.get_num_threads(),
         "breakdown_ms": parts,
         "preset": "cpu",
+        "width": args.width or rqvae.RQVAE_PRESETS["cpu"]["width"],
         "rows": rows,
         "throughput": throughput,
         "speedup_R20_vs_R1": throughput[20]["decisions_per_second"]
         / throughput[1]["decisions_per_second"],
     }
-    (out / "latency.json").write_text(json.dumps(result, indent=1))
-    plot(rows, out / "latency.png")
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1))
+    plot(rows, out / f"{name}.png")
     print(
         f"R=20 gives {result['speedup_R20_vs_R1']:.1f}x the decisions/s of R=1; "
-        f"wrote {out}/latency.json and latency.png"
+        f"wrote {out}/{name}.json and {name}.png"
     )
+
+
+def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
+    """``--cell-only``: the C = 6, M = 16, H = 3 cell's median decision and its breakdown."""
+    model, cfg = models(6, args.width), mcts.PlannerConfig(**base.__dict__)
+    ms = [1000 * t for t in single_decisions(model, cfg, 6, args.repeats)]
+    parts = breakdown(model, cfg, 6, args.repeats)
+    result = {"median_ms": float(np.median(ms)), "min_ms": min(ms), "times_ms": ms,
+              "repeats": args.repeats, "breakdown_ms": parts, "threads": torch.get_num_threads(),
+              "width": args.width or rqvae.RQVAE_PRESETS["cpu"]["width"]}  # fmt: skip
+    print(f"C=6, M=16, H=3, R=1, width {result['width']}: median {result['median_ms']:.1f} ms "
+          f"(min {min(ms):.1f}) per decision over {args.repeats}; by call: "
+          + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip
+    path.write_text(json.dumps(result, indent=1))
+    return result
 
 
 def plot(rows, path):

@@ -255,6 +255,20 @@ def test_latency_breakdown_times_every_planner_call():
     assert sum(r["share"] for r in ops) <= 1.0 + 1e-9
 
 
+def test_latency_cell_at_a_small_width_keeps_every_other_size(tmp_path):
+    """``bench/latency.py --cell-only --width 8``: both models 8 wide, the rest as the cpu
+    preset (the same operators on small matrices); the cell's median and breakdown saved."""
+    lat = bench("latency")
+    m = lat.models(6, width=8)
+    assert m.rq.cfg.width == m.rq.cfg.code_dim == m.prior.cfg.width == 8
+    assert m.rq.cfg.n_layer == lat.models(6).rq.cfg.n_layer and m.rq.cfg.codebook_size == 512
+    res = lat.main(lat.LatencyConfig(repeats=2, out=str(tmp_path), width=8, cell_only=True))
+    saved = json.loads((tmp_path / "latency_w8_cell.json").read_text())
+    assert saved["width"] == 8 and saved["median_ms"] == res["median_ms"] >= saved["min_ms"] > 0
+    assert len(saved["times_ms"]) == 2
+    assert set(saved["breakdown_ms"]) >= {"node", "decode_next", "other"}
+
+
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     """``bench/paired.py``: the per-episode differences of two columns on the same episodes,
     per set and pooled; columns on other episodes, or a set not evaluated, are refused."""
