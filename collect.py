@@ -19,12 +19,19 @@ Two steps:
    Every pooled dataset holds ``--size`` transitions (default 1M, D4RL's scale), a third per
    regime; ``--size 100000`` makes a small one (its own dataset id, ``...-100k-v0``).
 
+Each dataset's ``stats.json`` records its recipe (``recipe``: the SHA-256 of this file's and
+``envs.py``'s source, of the policy files, the library versions and the settings); a run
+that finds one of ours on disk with another recipe builds it again (``stale``), so no dataset
+outlives the code that made it.
+
 Shapes: ``R`` parallel envs, ``obs_dim``, ``act_dim``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.metadata
 import json
 import sys
 import time
@@ -46,6 +53,19 @@ SAC_BUDGET = {"hopper": (120_000, 10_000), "walker2d": (300_000, 20_000)}
 at 120k steps its best snapshot scored 24.7 normalized, at 300k 61.4)."""
 DATASETS = ("medium", "medium-replay", "medium-expert")
 ADROIT_DATASETS = ("expert", "cloned", "human")
+RECIPE_MODULES = ("collect", "envs")
+"""The modules whose source decides the transitions a dataset holds (``data.py`` only stores
+them, and checks what it stores and reads)."""
+RECIPE_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "gymnasium-robotics")
+"""Libraries whose version changes the rollouts (the policies' forward, the simulator)."""
+
+
+def sha256(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()
+
+
+RECIPE_CODE = {m: sha256(Path(__file__).with_name(f"{m}.py").read_bytes()) for m in RECIPE_MODULES}
+"""Their source as this process imported it (an edit during a long build is not credited)."""
 
 
 @dataclass
@@ -177,7 +197,8 @@ def rollout(
     jobs = [(a, r) for a in range(len(actors)) for r in regimes]
     gen = torch.Generator().manual_seed(seed)
     ep_seed = seed * 1_000_003
-    bar = tqdm(total=len(jobs), desc=desc, unit="job")
+    per_job = episodes if episodes is not None else steps_per_actor
+    bar = tqdm(total=len(jobs) * per_job, desc=desc, unit="episode" if episodes else "step")
     for a, regime in jobs:
         batch = envs.EnvBatch(name, [regime] * num_envs)
         done_steps, done_eps = 0, 0
@@ -222,8 +243,8 @@ def rollout(
                 episodes_out.append(ep)
                 done_steps += L
                 done_eps += 1
+                bar.update(1 if episodes is not None else L)
         batch.close()
-        bar.update()
     bar.close()
     return episodes_out
 
@@ -485,6 +506,58 @@ def build_datasets(cfg: CollectConfig) -> dict:
     return write_datasets(cfg, {d: makers[d] for d in makers if d in wanted}, "SAC snapshots")
 
 
+def recipe(cfg: CollectConfig, dataset: str) -> dict:
+    """What the transitions of ``dataset`` built with ``cfg`` depend on: the source of
+    ``RECIPE_MODULES``, every file of the env's policy folder (its SAC snapshots, or its DAPG
+    policy and demonstrations), ``RECIPE_PACKAGES``' versions and the settings that draw the
+    episodes. Equal recipes build equal datasets (``tests/test_collect.py``)."""
+    pdir = Path(cfg.policy_dir) / cfg.env
+    h = hashlib.sha256()
+    files = sorted(p for p in pdir.rglob("*") if p.is_file()) if pdir.is_dir() else []
+    for f in files:
+        h.update(f"{f.relative_to(pdir).as_posix()} {sha256(f.read_bytes())}\n".encode())
+    settings = {"size": cfg.size or default_size(cfg.env), "seed": cfg.seed,
+                "num_envs": cfg.num_envs}  # fmt: skip
+    if dataset == "cloned":
+        settings["clone_steps"] = cfg.clone_steps
+    return {
+        "code": dict(RECIPE_CODE),
+        "policies": h.hexdigest(),
+        "packages": {p: importlib.metadata.version(p) for p in RECIPE_PACKAGES},
+        "settings": settings,
+    }
+
+
+def recipe_change(old: dict | None, new: dict) -> str:
+    """What of the code, the policy files and the libraries differs between two ``recipe``
+    records, in words ("" when nothing does; the settings are the dataset's own)."""
+    if not old:
+        return "it predates recipe records"
+    changed = [f"{m}.py" for m, h in new["code"].items() if old.get("code", {}).get(m) != h]
+    if old.get("policies") != new["policies"]:
+        changed.append("the policy files")
+    was = old.get("packages", {})
+    changed += [f"{k} {was.get(k)} -> {v}" for k, v in new["packages"].items() if was.get(k) != v]
+    return ", ".join(changed)
+
+
+def stale(cfg: CollectConfig) -> tuple[str, CollectConfig]:
+    """Why the dataset ``cfg`` names must be built again ("" when it need not), and the
+    settings to build it with: those it was built with (its recipe's seed, ``num_envs``,
+    ``clone_steps``), so that the rebuild is the same recipe under the current code. "" when
+    the dataset is not on disk (building it is the caller's first step anyway), when
+    ``collect.py`` did not write it (no ``stats.json``: a dataset of the user's own under our
+    id is used as it is), or when its recipe is this code's."""
+    size = cfg.size or default_size(cfg.env)
+    stats = Path(cfg.data_dir) / data.local_id(cfg.env, cfg.dataset, size) / "stats.json"
+    if not stats.is_file():
+        return "", cfg
+    old = json.loads(stats.read_text()).get("recipe")
+    kept = {k: v for k, v in (old or {}).get("settings", {}).items() if k != "size"}
+    cfg = dataclasses.replace(cfg, **kept)
+    return recipe_change(old, recipe(cfg, cfg.dataset)), cfg
+
+
 def write_datasets(cfg: CollectConfig, parts: dict, algorithm: str) -> dict:
     """Each dataset as a local Minari dataset plus its ``stats.json``; prints the table.
     ``parts`` maps a dataset name to its episodes, or to a function making them: each dataset
@@ -493,15 +566,15 @@ def write_datasets(cfg: CollectConfig, parts: dict, algorithm: str) -> dict:
     report = {}
     for d, eps in parts.items():
         eps = eps() if callable(eps) else eps
-        path = data.write_minari(
+        report[d] = {**dataset_report(cfg.env, eps, command), "recipe": recipe(cfg, d)}
+        path = data.write_minari(  # the data and its stats.json appear together, or neither
             data.local_id(cfg.env, d, cfg.size),
             eps,
             cfg.data_dir,
+            files={"stats.json": json.dumps(report[d], indent=1)},
             algorithm_name=algorithm,
             description=f"I-TAP {cfg.env} {d}: {command}",
         )
-        report[d] = dataset_report(cfg.env, eps, command)
-        data.atomic_write_text(path / "stats.json", json.dumps(report[d], indent=1))
         print(f"wrote {path}")
     print(markdown_report(cfg.env, report))
     return report

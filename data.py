@@ -361,8 +361,11 @@ def load_minari(dataset_id: str, data_dir: str | Path) -> list[Episode]:
     return validate(episodes, str(root))
 
 
-def write_minari(dataset_id: str, episodes: list[Episode], data_dir: str | Path, **meta) -> Path:
-    """Write episodes as a local Minari dataset, atomically (temp folder, then rename)."""
+def write_minari(
+    dataset_id: str, episodes: list[Episode], data_dir: str | Path, files=None, **meta
+) -> Path:
+    """Write episodes as a local Minari dataset, atomically (temp folder, then rename);
+    ``files``: name -> text of extra files (``stats.json``) that enter the folder with it."""
     import gymnasium as gym
     import minari
     from minari.data_collector import EpisodeBuffer
@@ -396,6 +399,8 @@ def write_minari(dataset_id: str, episodes: list[Episode], data_dir: str | Path,
                 action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
                 **meta,
             )
+        for name, text in (files or {}).items():
+            (tmp / dataset_id / name).write_text(text)
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp / dataset_id, final)

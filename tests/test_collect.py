@@ -77,3 +77,46 @@ def test_the_committed_policies_build_every_dataset(env, medium, expert, tmp_pat
         eps = data.load_dataset(name, env, cfg.data_dir, cfg.size)
         assert sorted({e.regime for e in eps}) == sorted(regimes)
         assert set(report[name]["regimes"]) == {str(float(r)) for r in regimes}
+
+
+def test_a_dataset_is_built_again_when_its_recipe_changes(tmp_path, monkeypatch, capsys):
+    """stats.json records the recipe; a run that finds our dataset made by other code or
+    policies builds it again with the settings it was built with (the same episodes, where
+    the change does not touch them), and leaves a dataset collect.py did not write as it is."""
+    import dataclasses
+
+    import config
+
+    cfg = collect.CollectConfig(env="hopper", dataset="medium", size=3 * 20, num_envs=2,
+                                data_dir=str(tmp_path / "data"))  # fmt: skip
+    collect.build_datasets(cfg)
+    folder = tmp_path / "data" / data.local_id("hopper", "medium", cfg.size)
+    saved = json.loads((folder / "stats.json").read_text())["recipe"]
+    assert saved == collect.recipe(cfg, "medium") and saved["settings"]["num_envs"] == 2
+    # the settings are the dataset's own: asking with others neither stales nor changes them
+    why, kept = collect.stale(dataclasses.replace(cfg, num_envs=32))
+    assert why == "" and kept.num_envs == 2
+    pol = tmp_path / "pol"
+    (pol / "hopper").mkdir(parents=True)
+    for f in (collect.POLICY_DIR / "hopper").iterdir():
+        (pol / "hopper" / f.name).write_bytes(f.read_bytes())
+    moved = dataclasses.replace(cfg, policy_dir=str(pol))
+    assert collect.stale(moved)[0] == ""  # the files' content counts, not where they are
+    (pol / "hopper" / "snapshots.json").write_text("{}")
+    assert collect.stale(moved)[0] == "the policy files"
+    before = data.load_dataset("medium", "hopper", cfg.data_dir, cfg.size)
+    run = config.TrainConfig(env="hopper", dataset="medium", data_size=cfg.size,
+                             data_dir=cfg.data_dir)  # fmt: skip
+    monkeypatch.setitem(collect.RECIPE_CODE, "collect", "0" * 64)  # as if collect.py changed
+    assert collect.stale(cfg)[0] == "collect.py"
+    capsys.readouterr()
+    again = config.load_episodes(run)
+    assert "another recipe (collect.py): building it again" in capsys.readouterr().out
+    assert collect.stale(cfg)[0] == ""  # rebuilt under the current recipe, with num_envs 2 ...
+    for x, y in zip(before, again, strict=True):  # ... so the same episodes
+        np.testing.assert_array_equal(x.observations, y.observations)
+    config.load_episodes(run)
+    assert "building" not in capsys.readouterr().out  # current: read, not rebuilt
+    (folder / "stats.json").unlink()  # a dataset of the user's own under our id
+    assert collect.stale(cfg)[0] == "" and len(config.load_episodes(run)) == len(before)
+    assert collect.recipe_change(None, saved) == "it predates recipe records"
