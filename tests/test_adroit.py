@@ -163,6 +163,20 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     assert (run / "eval/history_clone_no_rewards/results.md").is_file()
     other = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20, clone_draw=1))
     assert other["clone_seed"] == 1 and (run / "eval/history_clone_draw1/results.json").is_file()
+    # goal_leak: the probe of the goal on the data against the agent's own states, on a
+    # POMDP copy of this run's config (it reads the config, the data and the clone only)
+    pomdp = tmp_path / "pen-pomdp"
+    pomdp.mkdir()
+    saved = json.loads((run / "config.json").read_text())
+    (pomdp / "config.json").write_text(json.dumps({**saved, "pomdp": True}))
+    spec = importlib.util.spec_from_file_location("gl", ROOT / "bench/goal_leak.py")
+    gl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gl)
+    leak = gl.main(gl.LeakConfig(str(pomdp), before=4, episodes=2))
+    assert len(leak["r2"]) == 4 and all(np.isfinite(v).all() for v in leak["r2"].values())
+    assert (pomdp / "eval/goal_leak/results.md").is_file() and (pomdp / "bc.pt").is_file()
+    with pytest.raises(ValueError, match="for pen POMDP runs"):
+        gl.main(gl.LeakConfig(str(run)))
     again = evaluate.evaluate(run, settings, compare=["tree_depth=0"])  # beside its results
     assert all(v["returns"] == out["settings"][k]["returns"] for k, v in again["settings"].items())
     assert all(len(v) == 2 and np.isfinite(v).all() for v in res["scores"].values())

@@ -316,3 +316,22 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     (other / "results.json").write_text(json.dumps(res))
     with pytest.raises(ValueError, match="set 2.*different episodes"):
         paired.main(cfg)
+
+
+def test_goal_leak_probe_reads_the_goal_only_where_the_observation_carries_it():
+    """``bench/goal_leak.py``: its features are the masked observation (the goal columns
+    zero); a probe fitted where a visible feature follows the goal reads it there and not on
+    observations where that feature does not."""
+    gl = bench("goal_leak")
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(200, 5, 45))
+    obs[..., 0] = obs[..., gl.GOAL[0]]  # goal x shows in a visible channel, as in the data
+    x, y = gl.probe_rows(obs, 5)
+    assert x.shape == (800, 45) and y.shape == (800, 2) and (x[:, gl.GOAL] == 0).all()
+    probe, mean = gl.fit_ridge(x, y, 1e-3), y.mean(0)
+    seen = gl.r2(probe(x), y, mean)
+    assert seen[0] > 0.95 and abs(seen[1]) < 0.1
+    own = obs.copy()
+    own[..., 0] = rng.normal(size=own.shape[:2])  # an agent's states: the channel says nothing
+    xo, yo = gl.probe_rows(own, 5)
+    assert gl.r2(probe(xo), yo, mean)[0] < 0.1
