@@ -335,3 +335,31 @@ def test_goal_leak_probe_reads_the_goal_only_where_the_observation_carries_it():
     own[..., 0] = rng.normal(size=own.shape[:2])  # an agent's states: the channel says nothing
     xo, yo = gl.probe_rows(own, 5)
     assert gl.r2(probe(xo), yo, mean)[0] < 0.1
+
+
+def test_blind_start_hides_the_goal_from_the_expert_for_its_first_steps(tmp_path):
+    """``bench/blind_start.py``: the expert acts on the masked observation for the first
+    ``blind`` steps of every episode, on the full one after; the data and a config-only run
+    folder (POMDP, that file as its dataset) are written."""
+    bs = bench("blind_start")
+    seen = []
+
+    class Spy:
+        def act(self, obs, generator=None):
+            seen.append(obs.copy())
+            return np.zeros((len(obs), 24))
+
+    actor = bs.BlindStart(Spy(), blind=3, T=5)
+    obs = np.ones((2, 45))
+    for _ in range(10):  # two episodes of 5 steps
+        actor.act(obs)
+    goal = list(envs.get_spec("pen").pomdp_mask)
+    hidden = [bool((o[:, goal] == 0).all()) for o in seen]
+    assert hidden == [True] * 3 + [False] * 2 + [True] * 3 + [False] * 2
+    run = bs.main(bs.BlindConfig(blind=2, size=200, num_envs=2, data_dir=str(tmp_path / "d"),
+                                 run_dir=str(tmp_path / "r")))  # fmt: skip
+    cfg = config.load_config(run)
+    assert cfg.pomdp and cfg.env == "pen" and Path(cfg.dataset).is_file()
+    eps = config.load_episodes(cfg)
+    assert len(eps) == 2 and all(len(e) == 100 for e in eps)
+    assert all((e.observations[:, goal] == 0).all() for e in eps)  # masked as the run is
