@@ -2,6 +2,8 @@
 the memoryless one (a diagnostic, not a test).
 
     python bench/history_clone.py --checkpoint runs/<run> [--history 18] [--episodes 50]
+    python bench/history_clone.py --checkpoint runs/<run> --clone-draw d   # d = 1, 2, ...
+    python bench/history_clone.py --checkpoint runs/<run> --summary 5      # draws 0-4 pooled
 
 Both clones are the same MLP (``collect.fit_clone``, ``evaluate.BC_STEPS`` Adam steps) fitted
 to the run's own training episodes (POMDP-masked as the run is). The history clone's input is
@@ -63,6 +65,9 @@ class HistoryConfig:
     moves by tens of points with its seed on pen POMDP."""
     steps: int = evaluate.BC_STEPS
     threads: int = 1
+    summary: int = 0
+    """Fit nothing: pool the saved results of draws 0 .. summary-1 (these flags otherwise)
+    into one table, each draw's paired difference and their mean over the draws."""
 
 
 def block_sums(rew: np.ndarray, t, k: int, block: int) -> np.ndarray:
@@ -129,7 +134,58 @@ def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True, blo
     return hist.rew[:, :T].sum(1)
 
 
+def result_dir(args: HistoryConfig, draw: int) -> Path:
+    """``<run>/eval/history_clone<tags>``: one folder per flag setting and clone draw."""
+    tag = ("" if args.rewards else "_no_rewards") + (
+        f"_block{args.reward_block}" if args.reward_block > 1 else "") + (
+        f"_obs{args.obs_block}" if args.obs_block > 1 else "") + (
+        f"_set{args.eval_seed}" if args.eval_seed else "") + (
+        f"_draw{draw}" if draw else "")  # fmt: skip
+    return Path(args.checkpoint) / "eval" / ("history_clone" + tag)
+
+
+def summarize(args: HistoryConfig) -> dict:
+    """``--summary N``: the saved draws 0 .. N-1 of these flags -> per draw both clones'
+    scores and their paired difference; the mean difference ± its SE over the draws, and
+    ± the SE over episodes of each episode's mean over the draws."""
+    draws = []
+    for d in range(args.summary):
+        f = result_dir(args, d) / "results.json"
+        if not f.is_file():
+            raise FileNotFoundError(f"{f} is missing; run this command with --clone-draw {d} "
+                                    "first (without --summary)")  # fmt: skip
+        draws.append(json.loads(f.read_text())["scores"])
+    (a, b), n = list(draws[0]), len(draws)
+    x = np.array([d[a] for d in draws])  # (draws, episodes)
+    y = np.array([d[b] for d in draws])
+    diff = (y - x).mean(1)
+    se = lambda v: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    cells = lambda v: " | ".join(f"{m:.1f}" for m in v)
+    md = [f"# History clone over {n} clone draws: {args.checkpoint}", "",
+          "| clone draw | " + " | ".join(str(d) for d in range(n)) + " | mean |",
+          "|---|" + "---|" * (n + 1),
+          f"| {a} | {cells(x.mean(1))} | {x.mean():.1f} |",
+          f"| {b} | {cells(y.mean(1))} | {y.mean():.1f} |",
+          f"| {b} − {a} (paired) | " + " | ".join(
+              f"{m:+.1f} ± {evaluate.standard_error(v):.1f}" for m, v in zip(diff, y - x))
+          + f" | {diff.mean():+.1f} ± {se(diff):.1f} over the draws |", "",
+          f"Each episode scored by the mean of the {n} clones: {b} − {a} "
+          f"{(y - x).mean():+.1f} ± {evaluate.standard_error((y - x).mean(0)):.1f} over "
+          f"{x.shape[1]} episodes."]  # fmt: skip
+    text = "\n".join(md) + "\n"
+    print(text)
+    out = result_dir(args, 0).with_name(result_dir(args, 0).name + f"_summary{n}")
+    res = {"draws": n, "labels": [a, b], "mean_diff": float(diff.mean()),
+           "se_over_draws": se(diff), "per_draw_diff": diff.tolist(),
+           "se_over_episodes": evaluate.standard_error((y - x).mean(0))}  # fmt: skip
+    data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
+    data.atomic_write_text(out / "results.md", text)
+    return res
+
+
 def main(args: HistoryConfig) -> dict:
+    if args.summary:
+        return summarize(args)
     torch.set_num_threads(args.threads)
     cfg = config.load_config(args.checkpoint)
     if cfg.env not in envs.ADROIT:
@@ -164,12 +220,7 @@ def main(args: HistoryConfig) -> dict:
           f"{d.mean():+.1f} ± {evaluate.standard_error(d):.1f} |"]  # fmt: skip
     text = "\n".join(md) + "\n"
     print(text)
-    tag = ("" if args.rewards else "_no_rewards") + (
-        f"_block{args.reward_block}" if args.reward_block > 1 else "") + (
-        f"_obs{args.obs_block}" if args.obs_block > 1 else "") + (
-        f"_set{args.eval_seed}" if args.eval_seed else "") + (
-        f"_draw{args.clone_draw}" if args.clone_draw else "")  # fmt: skip
-    out = Path(args.checkpoint) / "eval" / ("history_clone" + tag)
+    out = result_dir(args, args.clone_draw)
     res = {"seeds": seeds, "history": args.history, "steps": args.steps, "rewards": args.rewards,
            "clone_seed": clone_seed,
            "reward_block": args.reward_block, "obs_block": args.obs_block,

@@ -163,6 +163,13 @@ def test_one_command_builds_pen_expert_trains_and_scores(tmp_path, monkeypatch):
     assert (run / "eval/history_clone_no_rewards/results.md").is_file()
     other = hc.main(hc.HistoryConfig(str(run), history=2, episodes=2, steps=20, clone_draw=1))
     assert other["clone_seed"] == 1 and (run / "eval/history_clone_draw1/results.json").is_file()
+    pooled = hc.main(hc.HistoryConfig(str(run), history=2, summary=2))  # draws 0 and 1, saved
+    want = [np.mean(np.subtract(r["scores"]["history 2"], r["scores"]["memoryless"]))
+            for r in (res, other)]  # fmt: skip
+    np.testing.assert_allclose(pooled["per_draw_diff"], want)
+    assert pooled["mean_diff"] == pytest.approx(np.mean(want))
+    with pytest.raises(FileNotFoundError, match="--clone-draw 2"):
+        hc.main(hc.HistoryConfig(str(run), history=2, summary=3))
     # goal_leak: the probe of the goal on the data against the agent's own states, on a
     # POMDP copy of this run's config (it reads the config, the data and the clone only)
     pomdp = tmp_path / "pen-pomdp"
