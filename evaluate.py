@@ -19,7 +19,6 @@ Shapes: ``R`` parallel episodes, ``c`` context, ``D`` depth, ``L`` macro length.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import sys
 import time
@@ -284,7 +283,7 @@ def memoryless_clone(run_dir, steps: int = 0, draw: int = 0) -> tuple[collect.Cl
     cfg = config.load_config(run)
     want = {"dataset": cfg.dataset, "data_size": cfg.data_size, "pomdp": cfg.pomdp,
             "seed": cfg.seed, "val_frac": cfg.val_frac, "steps": steps,
-            "code": sha256(Path(collect.__file__).read_bytes())}  # fmt: skip
+            "code": collect.RECIPE_CODE["collect"]}  # fmt: skip
     if draw:
         want["draw"] = draw
     f = run / (f"bc{draw}.pt" if draw else "bc.pt")
@@ -618,9 +617,7 @@ AGENT_MODULES = ("envs", "data", "rqvae", "prior", "mcts", "evaluate", "config")
 """The modules whose source decides what the agent does in an episode."""
 
 
-def sha256(b: bytes) -> str:
-    return hashlib.sha256(b).hexdigest()
-
+sha256 = collect.sha256  # one home of the hex digest (collect.py hashes its recipes with it)
 
 CODE = {m: sha256(Path(__file__).with_name(f"{m}.py").read_bytes()) for m in AGENT_MODULES}
 """The source of the agent's modules as this process imported them (hashed at import, so an
