@@ -21,8 +21,8 @@ Two steps:
 
 Each dataset's ``stats.json`` records its recipe (``recipe``: the SHA-256 of this file's and
 ``envs.py``'s source, of the policy files, the library versions and the settings); a run
-that finds one of ours on disk with another recipe builds it again (``stale``), so no dataset
-outlives the code that made it.
+that finds one of ours on disk made by other code, policies or libraries builds it again with
+its recorded settings (``stale``), so no dataset outlives the code that made it.
 
 Shapes: ``R`` parallel envs, ``obs_dim``, ``act_dim``.
 """

@@ -516,24 +516,25 @@ def export_run(run_dir: str | Path, out: str | Path, weights: str = "average") -
 
 def load_episodes(cfg: TrainConfig) -> list[data.Episode]:
     """The run's dataset, built by collect.py first when it is one of ours and not on disk,
-    or on disk from another recipe (``collect.stale``: other code, policies, libraries or
-    settings); checked against the env, POMDP-masked with ``cfg.pomdp``."""
+    or on disk from another recipe (``collect.stale``: other code, policy files or libraries;
+    rebuilt with the settings it was built with); checked against the env, POMDP-masked with
+    ``cfg.pomdp``."""
     ours = cfg.dataset in collect.DATASETS + collect.ADROIT_DATASETS
-    recipe = collect.CollectConfig(
+    build = collect.CollectConfig(
         env=cfg.env, dataset=cfg.dataset, data_dir=cfg.data_dir, size=cfg.data_size, seed=0
     )
-    why, recipe = collect.stale(recipe) if ours else ("", recipe)
+    why, build = collect.stale(build) if ours else ("", build)
     if why:
         print(f"the {cfg.dataset} dataset for {cfg.env} in {cfg.data_dir} was built by another "
               f"recipe ({why}): building it again")  # fmt: skip
-        collect.build_datasets(recipe)
+        collect.build_datasets(build)
     try:
         episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir, cfg.data_size)
     except FileNotFoundError:
         if not ours:
             raise
         print(f"no {cfg.dataset} dataset for {cfg.env} in {cfg.data_dir}: building it")
-        collect.build_datasets(recipe)
+        collect.build_datasets(build)
         episodes = data.load_dataset(cfg.dataset, cfg.env, cfg.data_dir, cfg.data_size)
     envs.check_obs_dim(cfg.env, episodes[0].observations.shape[-1])
     spec = envs.get_spec(cfg.env)
