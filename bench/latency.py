@@ -198,7 +198,7 @@ def main(args: LatencyConfig):
         "threads": torch.get_num_threads(),
         "breakdown_ms": parts,
         "preset": "cpu",
-        "width": args.width or rqvae.RQVAE_PRESETS["cpu"]["width"],
+        "width": model.rq.cfg.width,
         "rows": rows,
         "throughput": throughput,
         "speedup_R20_vs_R1": throughput[20]["decisions_per_second"]
@@ -219,7 +219,7 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
     parts = breakdown(model, cfg, 6, args.repeats)
     result = {"median_ms": float(np.median(ms)), "min_ms": min(ms), "times_ms": ms,
               "repeats": args.repeats, "breakdown_ms": parts, "threads": torch.get_num_threads(),
-              "width": args.width or rqvae.RQVAE_PRESETS["cpu"]["width"]}  # fmt: skip
+              "width": model.rq.cfg.width}  # fmt: skip
     print(f"C=6, M=16, H=3, R=1, width {result['width']}: median {result['median_ms']:.1f} ms "
           f"(min {min(ms):.1f}) per decision over {args.repeats}; by call: "
           + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip
