@@ -345,8 +345,14 @@ class ClonedPolicy(nn.Module):
         return self.net((obs - self.obs_mean) / self.obs_std)
 
     @torch.no_grad()
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """The mean action ``(R, act_dim)`` (float32, unclipped): what the memoryless clone
+        of the evaluations plays."""
+        return self(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+
+    @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
-        mean = self(torch.as_tensor(obs, dtype=torch.float32))
+        mean = torch.from_numpy(self.mean(obs))
         eps = torch.randn(mean.shape, generator=generator)
         return (mean + self.std * eps).clamp(-1, 1).numpy().astype(np.float64)
 

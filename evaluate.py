@@ -321,9 +321,7 @@ def evaluate_clone(
     masked = run.cfg.pomdp or settings.masked
     eps = []
     for pi, _ in clones:
-        act = lambda obs, pi=pi: pi(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-        with torch.no_grad():
-            eps.append(policy_episodes(run.cfg.env, slots, seeds, act, settings.max_steps, masked))
+        eps.append(policy_episodes(run.cfg.env, slots, seeds, pi.mean, settings.max_steps, masked))
     ep = {k: np.mean([e[k] for e in eps], 0) for k in eps[0]}
     res = episode_record(run.cfg.env, slots, ep, record, prov, time.time() - t0)
     if draws > 1:

@@ -105,10 +105,6 @@ def main(args: LeakConfig) -> dict:
     gen = torch.Generator().manual_seed(args.eval_seed)
     clone, _ = evaluate.memoryless_clone(args.checkpoint)
 
-    def clone_act(obs):
-        with torch.no_grad():
-            return clone(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-
     sources = {
         "held-out data episodes": stack(val_eps),
         "DAPG expert (noisy, as the data), seeing the goal": rollout_obs(
@@ -116,7 +112,7 @@ def main(args: LeakConfig) -> dict:
         "DAPG expert given the masked observation": rollout_obs(
             expert.mean, seeds, args.before, True),
         "the run's memoryless clone, masked env": rollout_obs(
-            clone_act, seeds, args.before, True),
+            clone.mean, seeds, args.before, True),
     }  # fmt: skip
     rows = {}
     for name, obs in sources.items():

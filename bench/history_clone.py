@@ -127,7 +127,7 @@ def rollout(name: str, pi, seeds, k: int, pomdp: bool, rewards: bool = True, blo
     for t in range(T):
         rew = hist.rew if rewards else np.zeros_like(hist.rew)
         x = stack_history(hist.obs, hist.act, rew, t, k, block, obs_block)
-        hist.step(batch, every, np.clip(pi(torch.as_tensor(x)).numpy(), -1.0, 1.0), t)
+        hist.step(batch, every, np.clip(pi.mean(x), -1.0, 1.0), t)
         if batch.done.all():
             break
     batch.close()
@@ -174,7 +174,8 @@ def summarize(args: HistoryConfig) -> dict:
           f"{x.shape[1]} episodes."]  # fmt: skip
     text = "\n".join(md) + "\n"
     print(text)
-    out = result_dir(args, 0).with_name(result_dir(args, 0).name + f"_summary{n}")
+    first = result_dir(args, 0)
+    out = first.with_name(first.name + f"_summary{n}")
     res = {"draws": n, "labels": [a, b], "mean_diff": float(diff.mean()),
            "se_over_draws": se(diff), "per_draw_diff": diff.tolist(),
            "se_over_episodes": evaluate.standard_error((y - x).mean(0))}  # fmt: skip
