@@ -11,7 +11,8 @@ already do (pen's reward is a linear equation in the hidden goal orientation), s
 fitted to this data can only act on the goal at that step by reading the rewards in its
 history. Writes ``data/pen-expert-blind<k>-<size>.hdf5`` (train on it with ``train.py --env
 pen --dataset <file> --pomdp``) and ``runs/pen__blind<k>-data__0/config.json``, a run folder
-holding only the config, that ``bench/history_clone.py`` and ``bench/goal_leak.py`` read.
+holding only the config (and the data's statistics, ``dataset_stats.json``), that
+``bench/history_clone.py`` and ``bench/goal_leak.py`` read.
 
 Shapes: ``R`` parallel envs, ``o`` / ``a`` observation / action sizes.
 """
