@@ -1,7 +1,7 @@
 """Decision latency of the planner (Sec. 4.3, "Decision Time vs Context Length").
 
     python bench/latency.py [--repeats 5] [--out bench/results] [--profile]
-    python bench/latency.py --cell-only --repeats 30 --threads 1 [--width 16]
+    python bench/latency.py --cell-only --repeats 30 --threads 1 [--width 16] [--compile [--bf16]]
 
 Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper's search
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
@@ -10,7 +10,9 @@ per second with R = 1 and R = 20 roots planned in one batched call, with the spl
 tree construction (model calls) and search (compiled loops), and at C = 6, M = 16, H = 3 the
 time in each ``PlannerModel`` call (``breakdown_ms``). Writes latency.json and latency.png
 (``latency_w<width>.*`` with ``--width``; ``--cell-only``: that cell alone, each of its single
-decisions in order, their median and minimum, ``latency[_w<width>]_cell.json``).
+decisions in order, their median and minimum, ``latency[_w<width>]_cell.json``; with
+``--compile`` the planner's model calls run as ``torch.compile`` graphs, ``_compiled`` /
+``_compiled_bf16`` in the name, and the decisions are checked against the eager planner's).
 """
 
 import collections
@@ -22,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.utils._pytree as pytree
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -70,18 +73,35 @@ def time_decision(model, cfg, R, c, repeats):
     return total / repeats, build / repeats, search / repeats
 
 
-def single_decisions(model, cfg, c, repeats) -> list[float]:
-    """Seconds of each of ``repeats`` single decisions (R = 1) after two warm-ups, in order:
-    a shared machine's speed moves in phases, which the series shows and a mean hides."""
+def single_decisions(models_, cfg, c, repeats) -> list[list[float]]:
+    """Seconds of each of ``repeats`` single decisions (R = 1) per planner model, after two
+    warm-ups, in order; several models take turns decision by decision (who goes first
+    alternates), so that a shared machine's phases of speed, which the series shows and a
+    mean hides, fall on all of them alike and their per-decision differences are paired."""
     obs, ctx, pad, gens = roots(1, c)
-    for _ in range(2):
-        mcts.plan(model, obs, ctx, pad, cfg, gens)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        mcts.plan(model, obs, ctx, pad, cfg, gens)
-        times.append(time.perf_counter() - t)
+    for model in models_:
+        for _ in range(2):
+            mcts.plan(model, obs, ctx, pad, cfg, gens)
+    times = [[] for _ in models_]
+    for i in range(repeats):
+        for j in range(len(models_))[:: 1 if i % 2 == 0 else -1]:
+            t = time.perf_counter()
+            mcts.plan(models_[j], obs, ctx, pad, cfg, gens)
+            times[j].append(time.perf_counter() - t)
     return times
+
+
+def same_decisions(eager, other, cfg, c, n: int) -> float:
+    """Share of n decisions (R = 1, each root its own random context and stream) in which two
+    planners of the same models choose the same root stack."""
+    same = 0
+    for i in range(n):
+        torch.manual_seed(1000 + i)
+        obs, ctx, pad, _ = roots(1, c)
+        a, b = (mcts.plan(m, obs, ctx, pad, cfg, [torch.Generator().manual_seed(i)]).stack
+                for m in (eager, other))  # fmt: skip
+        same += bool(torch.equal(a, b))
+    return same / n
 
 
 class Timed:
@@ -100,6 +120,47 @@ class Timed:
             return out
 
         return timed
+
+
+class Compiled:
+    """A ``mcts.PlannerModel`` whose queries are ``torch.compile`` graphs (``--compile``): each
+    ``prior.LatentModel`` query becomes one inductor graph per input shape (a tree level has
+    its own), so the ~1800 operator calls of a decision become a few dozen kernels and GEMMs.
+    The math is the model's; ``bf16`` autocasts inside the graphs (pays only where the CPU
+    has bf16 units). A benchmark, not the evaluation's planner: the first decision compiles
+    for minutes, and every new batch size compiles again.
+
+    Compiled graphs do not take ``torch.inference_mode`` tensors, in which the planner runs:
+    each query clones its inference-tensor inputs into normal ones and runs under
+    ``no_grad``, on a copy of the model class whose queries are undecorated. (``backend``:
+    torch.compile's; the tests trace with ``aot_eager``, no C++ compiler.)"""
+
+    def __init__(self, model, bf16: bool = False, backend: str = "inductor"):
+        plain = type("PlainLatentModel", (type(model),), {})
+        for name, f in vars(type(model)).items():  # inference_mode off inside the graphs
+            if hasattr(f, "__wrapped__"):
+                setattr(plain, name, f.__wrapped__)
+        self.model = object.__new__(plain)
+        self.model.__dict__.update(model.__dict__)
+        self.bf16, self.backend, self.fns = bf16, backend, {}
+        torch._dynamo.config.recompile_limit = 64  # one graph per level and query
+
+    def __getattr__(self, name):
+        if name not in self.fns:
+            self.fns[name] = torch.compile(
+                getattr(type(self.model), name), dynamic=False, backend=self.backend
+            )
+        fn = self.fns[name]
+
+        def query(*args, **kw):
+            normal = lambda t: t.clone() if t.is_inference() else t
+            as_f32 = lambda t: t.float() if t.dtype == torch.bfloat16 else t
+            with (torch.inference_mode(False), torch.no_grad(),
+                  torch.autocast("cpu", torch.bfloat16, enabled=self.bf16)):  # fmt: skip
+                args, kw = pytree.tree_map_only(torch.Tensor, normal, (args, kw))
+                return pytree.tree_map_only(torch.Tensor, as_f32, fn(self.model, *args, **kw))
+
+        return query
 
 
 def breakdown(model, cfg, c, repeats) -> dict:
@@ -155,15 +216,26 @@ class LatencyConfig:
     cell_only: bool = False
     """Only the C = 6, M = 16, H = 3 cell (median of ``--repeats`` decisions) and its
     breakdown, not the whole grid, R = 20 or the plot."""
+    compile: bool = False
+    """With ``--cell-only``: the planner's model calls as ``torch.compile`` graphs
+    (``Compiled``; minutes of compiling first), checked against the eager planner."""
+    bf16: bool = False
+    """With ``--compile``: bfloat16 autocast inside the graphs."""
 
 
 def main(args: LatencyConfig):
+    if args.compile and not args.cell_only:
+        raise SystemExit("--compile times the C = 6, M = 16, H = 3 cell only: add --cell-only")
+    if args.bf16 and not args.compile:
+        raise SystemExit("--bf16 autocasts inside the compiled graphs: add --compile")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
     name = "latency" + (f"_w{args.width}" if args.width else "")
+    if args.compile:
+        name += "_compiled" + ("_bf16" if args.bf16 else "")
     if args.cell_only:
         return cell(args, base, out / f"{name}_cell.json")
     rows = []
@@ -215,14 +287,34 @@ def main(args: LatencyConfig):
 def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
     """``--cell-only``: the C = 6, M = 16, H = 3 cell's median decision and its breakdown."""
     model, cfg = models(6, args.width), mcts.PlannerConfig(**base.__dict__)
-    ms = [1000 * t for t in single_decisions(model, cfg, 6, args.repeats)]
+    width, agree, t0 = model.rq.cfg.width, None, time.perf_counter()
+    if args.compile:
+        model, eager = Compiled(model, args.bf16), model
+        agree = same_decisions(eager, model, cfg, 6, 20)  # compiles every level's graphs
+        print(f"compiled in {time.perf_counter() - t0:.0f} s; the same chosen stack as the "
+              f"eager planner in {100 * agree:.0f} % of 20 decisions")  # fmt: skip
+        times = single_decisions([model, eager], cfg, 6, args.repeats)
+        ms, eager_ms = (np.array(t) * 1000 for t in times)
+    else:
+        ms = np.array(single_decisions([model], cfg, 6, args.repeats)[0]) * 1000
     parts = breakdown(model, cfg, 6, args.repeats)
-    result = {"median_ms": float(np.median(ms)), "min_ms": min(ms), "times_ms": ms,
-              "repeats": args.repeats, "breakdown_ms": parts, "threads": torch.get_num_threads(),
-              "width": model.rq.cfg.width}  # fmt: skip
+    result = {"median_ms": float(np.median(ms)), "min_ms": float(ms.min()),
+              "times_ms": ms.tolist(), "repeats": args.repeats, "breakdown_ms": parts,
+              "threads": torch.get_num_threads(), "width": width, "compile": args.compile,
+              "bf16": args.bf16, "same_decisions_as_eager": agree}  # fmt: skip
     print(f"C=6, M=16, H=3, R=1, width {result['width']}: median {result['median_ms']:.1f} ms "
-          f"(min {min(ms):.1f}) per decision over {args.repeats}; by call: "
+          f"(min {ms.min():.1f}) per decision over {args.repeats}; by call: "
           + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip
+    if args.compile:  # the eager planner's decisions, taken in turns with the compiled ones
+        diff = ms - eager_ms
+        se = float(diff.std(ddof=1) / np.sqrt(len(diff)))
+        result.update(eager_median_ms=float(np.median(eager_ms)),
+                      eager_times_ms=eager_ms.tolist(), compiled_minus_eager_ms=float(diff.mean()),
+                      compiled_minus_eager_se=se)  # fmt: skip
+        print(
+            f"eager, in turns with it: median {np.median(eager_ms):.1f} ms; compiled - eager "
+            f"{diff.mean():+.1f} +- {se:.1f} ms per decision"
+        )
     path.write_text(json.dumps(result, indent=1))
     return result
 

@@ -269,6 +269,20 @@ def test_latency_cell_at_a_small_width_keeps_every_other_size(tmp_path):
     assert set(saved["breakdown_ms"]) >= {"node", "decode_next", "other"}
 
 
+def test_latency_compiled_planner_decides_as_the_eager_one():
+    """``bench/latency.py --compile``: the planner's queries as ``torch.compile`` graphs
+    (traced here with ``aot_eager``, no C++ compile) take the planner's inference tensors and
+    choose the eager planner's stacks; the flags it needs are checked first."""
+    lat = bench("latency")
+    m = lat.models(2, width=8)
+    cfg = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["tiny"])
+    assert lat.same_decisions(m, lat.Compiled(m, backend="aot_eager"), cfg, 2, 4) == 1.0
+    with pytest.raises(SystemExit, match="--cell-only"):
+        lat.main(lat.LatencyConfig(compile=True))
+    with pytest.raises(SystemExit, match="--compile"):
+        lat.main(lat.LatencyConfig(cell_only=True, bf16=True))
+
+
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     """``bench/paired.py``: the per-episode differences of two columns on the same episodes,
     per set and pooled; columns on other episodes, or a set not evaluated, are refused."""
