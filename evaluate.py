@@ -173,9 +173,12 @@ def run_episodes(
     render_every: int = 0,
     render_size: int = 256,
     masked: bool = False,
+    on_decision=None,
 ) -> dict:
     """One episode per (regime, seed) slot, all at once.
-    -> returns, lengths, falls (terminated episodes), success (Adroit), decision times; with
+    -> returns, lengths, falls (terminated episodes), success (Adroit), decision times, the
+    per-step rewards ``(slots, T)``; ``on_decision(live, t, decision)`` (e.g. a bench's
+    record of what the planner chose) is called at every decision; with
     ``render_every`` > 0 also ``frames``: per slot a list of ``(t, (size, size, 3) uint8)``,
     the state after step t, every ``render_every`` steps and at the episode's last step.
     ``masked``: the POMDP mask on the env's observations even if the run was trained without."""
@@ -200,9 +203,11 @@ def run_episodes(
     while t < T and not batch.done.all():
         live = np.flatnonzero(~batch.done)
         t0 = time.perf_counter()
-        plan = decide(run, hist, live, t, planner, [gens[i] for i in live]).plan
-        actions = plan.actions.cpu().numpy()  # (R_live, L, act_dim)
+        decision = decide(run, hist, live, t, planner, [gens[i] for i in live])
+        actions = decision.plan.actions.cpu().numpy()  # (R_live, L, act_dim)
         times.append((time.perf_counter() - t0, len(live)))
+        if on_decision is not None:
+            on_decision(live, t, decision)
         for j in range(min(every, T - t)):
             running, term = hist.step(batch, live, actions[:, j], t)
             length[running] += 1
@@ -219,7 +224,8 @@ def run_episodes(
     batch.close()
     returns = hist.rew[:, :T].sum(1)
     return {"returns": returns, "lengths": length, "falls": fell, "success": batch.success,
-            "decision_seconds": times, "frames": frames}  # fmt: skip
+            "decision_seconds": times, "frames": frames,
+            "rewards": hist.rew[:, :T].copy()}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- memoryless reference

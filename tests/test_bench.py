@@ -1,5 +1,6 @@
 """The diagnostics in bench/ run on a tiny run through public APIs (tyro configs)."""
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -14,6 +15,7 @@ import collect
 import config
 import data
 import envs
+import evaluate
 import mcts
 import train
 
@@ -70,6 +72,38 @@ def test_oracle_check_runs_the_chain(tiny_run):
     assert list(src) == ["the data", "D = 1", "unquantized z"] and src["the data"]["data"] == 0
     assert src["D = 1"]["data"] == pytest.approx(res["reconstruction"]["action (current)"]["rmse"])
     assert src["the data"]["mean"] > 0 and src["unquantized z"]["mean"] > 0  # the noise
+
+
+def test_optimism_sets_the_executed_stacks_decoded_return_against_the_paid_one(tiny_run):
+    """``bench/optimism.py``: the paid G^(L) is the discounted sum of the L rewards after the
+    decision (none where the episode ended first); the predicted one is the tree's G^(L) of
+    the root child the agent executed; optimism is their difference, episode by episode."""
+    op = bench("optimism")
+    r = np.tile(np.arange(10.0), (2, 1))
+    paid = op.paid_returns(r, np.array([10, 5]), [0, 1], 3, 0.5, 3)
+    assert paid[0] == 3 + 0.5 * 4 + 0.25 * 5 and np.isnan(paid[1])
+    run = config.load_run(tiny_run)
+    pcfg = dataclasses.replace(run.cfg.planner, tree_depth=2)
+    seen = []
+
+    def check(live, t, d):
+        tree, stack = d.plan.tree, d.plan.stack.numpy()
+        kids = tree.children(np.zeros(len(live), dtype=np.int64))
+        for i, k in enumerate(kids):
+            hit = [j for j in k if tree.valid[i, j] and (tree.stack[i, j] == stack[i]).all()]
+            seen.append((op.chosen_returns(run, d)[i], tree.GL[i, hit[0]]))
+
+    evaluate.run_episodes(run, [0.0, 5.0], [0, 1], pcfg, 9, on_decision=check)
+    assert len(seen) == 2 * 3
+    np.testing.assert_allclose(*np.array(seen).T, rtol=1e-5, atol=1e-5)
+    res = op.main(op.OptimismConfig(str(tiny_run), episodes=1))
+    assert list(res) == ["tree_depth=3", "tree_depth=0"]
+    for v in res.values():
+        assert v["decisions"] > 0 and np.isfinite(v["predicted"]) and np.isfinite(v["paid"])
+        assert v["optimism"] == pytest.approx(np.mean(v["optimism_per_episode"]))
+    assert (tiny_run / "eval/optimism/seed0/optimism.md").is_file()
+    with pytest.raises(ValueError, match="clone"):
+        op.main(op.OptimismConfig(str(tiny_run), compare=("bc",)))
 
 
 def test_q_check_scores_the_executed_choice(tiny_run, tmp_path):
