@@ -49,7 +49,8 @@ class OptimismConfig:
     """Episode set (``--eval.seed``)."""
     threads: int = 1
     out: str = ""
-    """Where to write optimism.json / optimism.md (default: <checkpoint>/eval/optimism)."""
+    """Where to write optimism.json / optimism.md (default:
+    <checkpoint>/eval/optimism/<settings>/seed<seed>)."""
 
 
 def chosen_returns(run: config.Run, decision) -> np.ndarray:
@@ -127,7 +128,8 @@ def main(args: OptimismConfig) -> dict:
            for k, v in res.items()]  # fmt: skip
     text = "\n".join(md) + "\n"
     print(text)
-    out = Path(args.out or Path(args.checkpoint) / "eval" / "optimism" / f"seed{args.seed}")
+    sub = evaluate.folder_name(args.compare)  # one folder per list of settings, as evaluate's
+    out = Path(args.out or Path(args.checkpoint) / "eval" / "optimism" / sub / f"seed{args.seed}")
     data.atomic_write_text(out / "optimism.json", json.dumps({"slots": slots, **res}, indent=1))
     data.atomic_write_text(out / "optimism.md", text)
     print(f"wrote {out}/optimism.json, optimism.md")

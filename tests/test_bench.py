@@ -101,7 +101,7 @@ def test_optimism_sets_the_executed_stacks_decoded_return_against_the_paid_one(t
     for v in res.values():
         assert v["decisions"] > 0 and np.isfinite(v["predicted"]) and np.isfinite(v["paid"])
         assert v["optimism"] == pytest.approx(np.mean(v["optimism_per_episode"]))
-    assert (tiny_run / "eval/optimism/seed0/optimism.md").is_file()
+    assert (tiny_run / "eval/optimism/tree_depth-3__tree_depth-0/seed0/optimism.md").is_file()
     with pytest.raises(ValueError, match="clone"):
         op.main(op.OptimismConfig(str(tiny_run), compare=("bc",)))
 
