@@ -125,10 +125,11 @@ class Timed:
 class Compiled:
     """A ``mcts.PlannerModel`` whose queries are ``torch.compile`` graphs (``--compile``): each
     ``prior.LatentModel`` query becomes one inductor graph per input shape (a tree level has
-    its own), so the ~1800 operator calls of a decision become a few dozen kernels and GEMMs.
-    The math is the model's; ``bf16`` autocasts inside the graphs (pays only where the CPU
-    has bf16 units). A benchmark, not the evaluation's planner: the first decision compiles
-    for minutes, and every new batch size compiles again.
+    its own), which fuses the elementwise operators between the matrix products (those stay
+    library calls) and drops the modules' Python overhead. The math is the model's; ``bf16``
+    autocasts inside the graphs (pays only where the CPU has bf16 units). A benchmark, not
+    the evaluation's planner: the first decision compiles for half a minute (bf16: minutes),
+    and every new batch size compiles again.
 
     Compiled graphs do not take ``torch.inference_mode`` tensors, in which the planner runs:
     each query clones its inference-tensor inputs into normal ones and runs under
@@ -218,7 +219,8 @@ class LatencyConfig:
     breakdown, not the whole grid, R = 20 or the plot."""
     compile: bool = False
     """With ``--cell-only``: the planner's model calls as ``torch.compile`` graphs
-    (``Compiled``; minutes of compiling first), checked against the eager planner."""
+    (``Compiled``; half a minute or more of compiling first), checked against the eager
+    planner and timed in turns with it."""
     bf16: bool = False
     """With ``--compile``: bfloat16 autocast inside the graphs."""
 
