@@ -73,8 +73,9 @@ def paid_returns(rewards: np.ndarray, lengths: np.ndarray, slot, t: int, gamma: 
 
 
 def optimism(run: config.Run, slots, seeds, label: str, max_steps: int = 0) -> dict:
-    """Drive the agent with one planner setting; -> per decision (episode, t, predicted,
-    paid), the score, and predicted − paid per episode."""
+    """Drive the agent with one planner setting; -> its score, the mean predicted and paid
+    G^(L) over the decisions, their correlation, and predicted − paid per episode (its mean
+    and SE: the optimism)."""
     pcfg, every = evaluate.label_settings(run.cfg.planner, label, 0)
     if every not in (0, run.cfg.macro_len):
         raise ValueError(f"--compare {label}: the paid G^(L) needs whole macro-actions")
