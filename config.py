@@ -287,7 +287,9 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
         context_len=cfg.context_len,
         codebook_size=cfg.rqvae.codebook_size,
         depth=cfg.rqvae.depth,
-        action_size=cfg.macro_len * act_dim if cfg.prior.action_loss > 0 else 0,
+        action_size=cfg.macro_len * act_dim
+        if cfg.prior.action_loss > 0 or cfg.prior.value_loss > 0
+        else 0,
         macro_len=cfg.macro_len,
     )
     cfg.planner = dataclasses.replace(cfg.planner, macro_len=cfg.macro_len, gamma=cfg.gamma)

@@ -64,7 +64,10 @@ class PlannerConfig:
     """How a candidate is scored: full (``G^(L) + gamma^L G(next)``) | gl-only (``G^(L)``,
     no next-token value) | blind (the full scores shuffled among each node's candidates
     before keep and backup: an ablation that leaves the tree's shape, prior and visit
-    machinery intact but removes what the value says)."""
+    machinery intact but removes what the value says) | context (full, with the G^(L) the
+    prior's value read-out predicts from the node's context and the candidate's decoded
+    actions instead of the one its code remembers; a prior trained with
+    ``--prior.value-loss``)."""
     act_depth: int = 0
     """Decode the executed macro-action from the first ``act_depth`` codes of the chosen
     stack (0 = all D). The finer residual codes of expert data mostly carry the behaviour's
@@ -77,9 +80,15 @@ class PlannerConfig:
     root_greedy: bool = False
     """Put the prior's greedy stack (what H = 0 plays) among the root's candidates, in place
     of the first sample, so that the search always weighs it (it is kept if it scores)."""
+    prior_weight: float = 0.0
+    """beta: add ``beta * (l - max l)`` to each candidate's G^(L) and score, l the prior's
+    log-probability of the stack and the max over the node's candidates (0 = the paper's
+    score). A stack's G^(L) is what its code remembers of its chunk; where the observation
+    hides what this episode pays, beta > 0 discounts the stacks the prior, reading the
+    context, finds unlikely here (DESIGN.md "Score and backup")."""
 
 
-VALUE_MODES = ("full", "gl-only", "blind")
+VALUE_MODES = ("full", "gl-only", "blind", "context")
 
 PLANNER_PRESETS = {
     "paper": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
@@ -118,10 +127,12 @@ class PlannerModel(Protocol):
         """n completions ``(P, n, D)`` of prefixes ``(P, d)`` drawn from the prior with
         uniforms ``u`` ``(P, n, D)`` (``act_mean``)."""
 
-    def current_return(self, node, stacks):
+    def current_return(self, node, stacks, source: str = "code"):
         """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and an
         opaque state of those candidates for ``decode_next`` (the real model: the decoder's
-        keys / values after them, so the outcomes never decode a candidate again)."""
+        keys / values after them, so the outcomes never decode a candidate again).
+        ``source="context"`` (``value=context`` only): the G^(L) predicted from the node's
+        context and the candidate's actions, not the one its code remembers."""
 
     def sample_outcomes(self, node, stacks, n: int, u, temperature, top):
         """n next-step stacks per candidate ``(P, S, n, D)``; u ``(P, S, n, D)``."""
@@ -223,7 +234,10 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     ``(P, S, N, D)``: G^(L) from the decoder's current-step head, N outcome stacks from the
     prior, decoded. -> score ``mean_n(G^(L) + gamma^L G(next))`` ``(P, S)``, G^(L) ``(P, S)``,
     G(next) ``(P, S, N)``, next observations ``(P, S, N, obs_dim)``."""
-    GL, current = model.current_return(node, stacks)
+    if cfg.value == "context":  # NOTE(deviation): not the paper's (off by default)
+        GL, current = model.current_return(node, stacks, source="context")
+    else:
+        GL, current = model.current_return(node, stacks)
     outcomes = model.sample_outcomes(
         node, stacks, u.shape[2], u, cfg.sample_temperature, cfg.sample_top
     )
@@ -234,6 +248,12 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
     score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)
     return score, GL, G_next, obs_next
+
+
+def prior_penalty(logit: torch.Tensor) -> torch.Tensor:
+    """``l - max l`` over each node's candidates ``(P, S)`` -> ``(P, S)``, <= 0: how many nats
+    less likely than the node's likeliest candidate each stack is under the prior."""
+    return logit - logit.amax(1, keepdim=True)
 
 
 def shuffle_within(x: torch.Tensor, ok: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
@@ -288,6 +308,11 @@ def expand_level(
     u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
     score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
     own_GL = GL  # a child's context holds its own stack's G^(L), whatever value=blind does
+    if cfg.prior_weight:
+        # NOTE(deviation): not in the paper (off by default): a KL-style penalty on stacks the
+        # prior finds unlikely under this node's context, in env units per nat
+        bonus = cfg.prior_weight * prior_penalty(logit)
+        score, GL = score + bonus, GL + bonus
     if cfg.value == "blind":  # a candidate's (G^(L), score) pair goes to a random sibling
         keys = uniforms(shuffle_generators, (W, S)).reshape(P, S).to(dev)
         score, GL = shuffle_within(score, ok, keys), shuffle_within(GL, ok, keys)

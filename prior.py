@@ -21,7 +21,9 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
   ``context_step_obs`` its L - 1 later observations (the ones its per-step rewards were
   earned in beside the first).
 * Optional loss terms, not in the paper: ``action_loss`` (a linear read-out of the current
-  state regressing the data's macro-action) and ``depth_weights`` (per-depth NLL weights).
+  state regressing the data's macro-action), ``value_loss`` (an MLP read-out of the current
+  state and the macro-action regressing its G^(L): the planner's ``value=context``) and
+  ``depth_weights`` (per-depth NLL weights).
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
 ``w`` width, ``n`` samples per row, ``S = 1 + obs_dim + L + (L-1) obs_dim`` the features of
@@ -79,7 +81,14 @@ class PriorConfig:
     a clone of the actions needs from the history (DESIGN.md "Options"; 0: the paper's
     L_prior only)."""
     action_size: int = 0
-    """L x act_dim, the read-out's size (set from the data when ``action_loss`` > 0)."""
+    """L x act_dim, the read-out's size (set from the data when ``action_loss`` or
+    ``value_loss`` > 0)."""
+    value_loss: float = 0.0
+    """Weight of an auxiliary loss: a value read-out of (the current position's trunk state,
+    the data's macro-action there in env units) regresses that token's G^(L), so the return
+    a planner scores a candidate with comes from the context and the candidate's actions,
+    not from what the candidate's code remembers (``--planner.value context``; DESIGN.md
+    "Score and backup"; 0: the paper's L_prior only)."""
     depth_weights: tuple[float, ...] = ()
     """Weight of each depth's NLL in the loss, one number or one per depth (empty: all 1,
     the paper's L_prior). Less weight on the finer depths, which on expert data mostly code
@@ -209,7 +218,13 @@ class Prior(nn.Module):
     """Temporal trunk + shared MLP depth head (Sec. 3.2)."""
 
     def __init__(
-        self, cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0), r_stats=(0.0, 1.0)
+        self,
+        cfg: PriorConfig,
+        obs_mean=None,
+        obs_std=None,
+        gl_stats=(0.0, 1.0),
+        r_stats=(0.0, 1.0),
+        value_stats=(0.0, 1.0),
     ):
         super().__init__()
         self.cfg = cfg
@@ -246,6 +261,17 @@ class Prior(nn.Module):
                 raise ValueError("action_loss needs action_size = L x act_dim (config.sync)")
             # NOTE(deviation): an auxiliary regression, not in the paper's L_prior (off)
             self.act_head = nn.Linear(w, cfg.action_size)
+        if cfg.value_loss > 0:
+            if cfg.action_size <= 0:
+                raise ValueError("value_loss needs action_size = L x act_dim (config.sync)")
+            # NOTE(deviation): the paper scores a candidate by the G^(L) its own code decodes
+            # to; this read-out (off by default) predicts it from the context and the
+            # candidate's actions instead (planner value=context)
+            self.value_head = nn.Sequential(
+                nn.Linear(w + cfg.action_size, w), nn.GELU(), nn.Linear(w, 1)
+            )
+            # mean and std of the data's G^(L), env units: the read-out's standardization
+            self.register_buffer("value_stats", torch.tensor(value_stats, dtype=torch.float32))
 
     def seen_features(self, seen, pad, start: int):
         """What the trunk adds for what the agent saw of the context tokens at positions
@@ -323,17 +349,33 @@ class Prior(nn.Module):
             pre = pre + F.linear(partial, W_p)
         return self.head[2](self.head[1](pre))
 
-    def forward(self, codes, pad, obs, seen=None, read_actions: bool = False):
+    def forward(self, codes, pad, obs, seen=None, read_actions: bool = False, actions=None):
         """Teacher-forced logits ``(B, T, D, K)`` for codes ``(B, T, D)`` of whole chunks
         (``seen`` ``(B, T, S)``: the tokens' [G^(L), o, r_1..r_L, o_2..o_L], env units,
         for a prior that reads it); with ``read_actions`` also the action read-out of the current
-        position ``(B, action_size)`` (``action_loss``; in the forward, so that a
-        DistributedDataParallel wrapper syncs its gradients)."""
+        position ``(B, action_size)`` (``action_loss``), with ``actions`` ``(B, action_size)``
+        (env units) also the standardized value read-out ``(B,)`` of the current position and
+        those actions (``value_loss``). The read-outs are in the forward so that a
+        DistributedDataParallel wrapper syncs their gradients."""
         h = self.states(codes, pad, obs, seen)
-        logits = self.logits(h, codes)
+        out = [self.logits(h, codes)]
+        now = h[:, self.cfg.context_len]
         if read_actions:
-            return logits, self.act_head(h[:, self.cfg.context_len])
-        return logits
+            out.append(self.act_head(now))
+        if actions is not None:
+            out.append(self.value_z(now, actions))
+        return out[0] if len(out) == 1 else tuple(out)
+
+    def value_z(self, h, actions) -> torch.Tensor:
+        """The value read-out, standardized: states h ``(..., w)`` and macro-actions
+        ``(..., L x act_dim)`` in env units -> ``(...)``."""
+        return self.value_head(torch.cat([h, actions.to(h.dtype)], -1)).squeeze(-1)
+
+    def context_value(self, h, actions) -> torch.Tensor:
+        """The G^(L) the value read-out predicts, env units ``(...)``, for states h ``(..., w)``
+        and macro-actions ``(..., L x act_dim)`` in env units (``value_loss``)."""
+        mean, std = self.value_stats
+        return self.value_z(h, actions).float() * std + mean
 
     def states(self, codes, pad, obs, seen=None) -> torch.Tensor:
         """Teacher-forced trunk states ``(B, T, w)``: ``h[:, t]`` predicts the stack at t."""
@@ -429,12 +471,18 @@ class Prior(nn.Module):
 
 
 def build(
-    cfg: PriorConfig, obs_mean=None, obs_std=None, gl_stats=(0.0, 1.0), r_stats=(0.0, 1.0)
+    cfg: PriorConfig,
+    obs_mean=None,
+    obs_std=None,
+    gl_stats=(0.0, 1.0),
+    r_stats=(0.0, 1.0),
+    value_stats=(0.0, 1.0),
 ) -> Prior:
     """The stage-2 model of ``cfg``; ``obs_mean`` / ``obs_std`` normalize its observation,
     ``gl_stats`` / ``r_stats`` (``return_stats`` of the data's G^(L) / per-step rewards) the
-    context rewards it reads with ``context_returns`` / ``context_rewards``."""
-    return Prior(cfg, obs_mean, obs_std, gl_stats, r_stats)
+    context rewards it reads with ``context_returns`` / ``context_rewards``, ``value_stats``
+    (the data's G^(L) mean and std, env units) the value read-out's target (``value_loss``)."""
+    return Prior(cfg, obs_mean, obs_std, gl_stats, r_stats, value_stats)
 
 
 def load(ckpt: dict, expect: PriorConfig | None = None) -> Prior:
@@ -449,23 +497,42 @@ def action_mse(pred, target, mask) -> torch.Tensor:
     return err.sum() / mask.sum().clamp(min=1)
 
 
-def loss(model, codes, pad, obs, mask, seen=None, actions=None) -> dict:
+def value_mse(z, returns, stats, mask) -> torch.Tensor:
+    """Mean squared error of the standardized value read-out z ``(B,)`` against the G^(L)
+    ``returns`` ``(B,)`` (env units; ``stats`` their mean and std) over the real rows
+    ``mask`` ``(B,)``."""
+    err = (z.float() - (returns - stats[0]) / stats[1]).pow(2) * mask
+    return err.sum() / mask.sum().clamp(min=1)
+
+
+def loss(model, codes, pad, obs, mask, seen=None, actions=None, current=None) -> dict:
     """L_prior (Sec. 3.2) of a batch: ``prior_nll`` of the teacher-forced logits. codes
     ``(B, T, D)``, pad / mask ``(B, T)``, obs ``(B, obs_dim)`` env units, seen ``(B, T, S)``
     the tokens' [G^(L), o, r_1..r_L, o_2..o_L] in env units (read only by a prior that reads
     them, ``reads_seen``); actions ``(B, L * act_dim)`` the current token's
-    macro-action, normalized (read only with ``action_loss``). -> ``prior_nll``'s dict and
-    ``loss``, what to minimize: the NLL (over depths weighted by ``depth_weights``), plus
-    ``action_loss`` times ``action_mse``."""
-    cfg = getattr(model, "module", model).cfg  # model may be a DistributedDataParallel wrapper
-    if cfg.action_loss <= 0:
+    macro-action, normalized (read only with ``action_loss``); current = (its macro-action
+    ``(B, L * act_dim)``, its G^(L) ``(B,)``), env units (read only with ``value_loss``).
+    -> ``prior_nll``'s dict and ``loss``, what to minimize: the NLL (over depths weighted by
+    ``depth_weights``), plus ``action_loss`` times ``action_mse`` and ``value_loss`` times
+    ``value_mse``."""
+    net = getattr(model, "module", model)  # model may be a DistributedDataParallel wrapper
+    cfg = net.cfg
+    read_a, read_v = cfg.action_loss > 0, cfg.value_loss > 0
+    if not (read_a or read_v):
         return nll_loss(model(codes, pad, obs, seen), codes, mask, cfg)
-    if actions is None:
+    if read_a and actions is None:
         raise ValueError("this prior has an action loss: pass the current actions")
-    logits, predicted = model(codes, pad, obs, seen, read_actions=True)
+    if read_v and current is None:
+        raise ValueError("this prior has a value loss: pass the current actions and G^(L)")
+    logits, *read = model(codes, pad, obs, seen, read_a, current[0] if read_v else None)
     out = nll_loss(logits, codes, mask, cfg)
-    out["action_mse"] = action_mse(predicted, actions, mask[:, cfg.context_len].float())
-    out["loss"] = out["loss"] + cfg.action_loss * out["action_mse"]
+    now = mask[:, cfg.context_len].float()
+    if read_a:
+        out["action_mse"] = action_mse(read[0], actions, now)
+        out["loss"] = out["loss"] + cfg.action_loss * out["action_mse"]
+    if read_v:
+        out["value_mse"] = value_mse(read[-1], current[1], net.value_stats, now)
+        out["loss"] = out["loss"] + cfg.value_loss * out["value_mse"]
     return out
 
 
@@ -557,11 +624,24 @@ class LatentModel:
         return out
 
     @torch.inference_mode()
-    def current_return(self, node, stacks):
+    def current_return(self, node, stacks, source: str = "code"):
         """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and what
-        ``decode_next`` continues from: the decoder's cache after the candidates."""
+        ``decode_next`` continues from: the decoder's cache after the candidates. ``source``
+        ``code``: the G^(L) the decoder reads from the stack (the paper's); ``context``: the
+        prior's value read-out of the node's state and the stack's decoded actions
+        (``value_loss``; planner ``value=context``)."""
         f, cache = self._decode(node, stacks.unsqueeze(2))
-        return f["GL"][:, :, 0], cache
+        if source == "code":
+            return f["GL"][:, :, 0], cache
+        if not hasattr(self.prior, "value_head"):
+            raise ValueError(
+                "--planner.value context reads the prior's value read-out, which this prior "
+                "has not: train it with --prior.value-loss 1 (or plan with value=full)"
+            )
+        P, S, _ = stacks.shape
+        acts = f["actions"][:, :, 0].clamp(-1.0, 1.0).flatten(-2)  # (P, S, L * act_dim)
+        h = node["h"].unsqueeze(1).expand(P, S, -1)
+        return self.prior.context_value(h, acts), cache
 
     @torch.inference_mode()
     def sample_outcomes(self, node, stacks, n, u, temperature, top):

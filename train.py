@@ -416,7 +416,10 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     tab = sampler.table
     gl_stats = prior.return_stats(tab.GL[tab.token_rows()])
     r_stats = prior.return_stats(tab.rew[tab.step_rows()])
-    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats, r_stats).to(device)
+    GL_all = tab.GL[tab.token_rows()]
+    value_stats = (float(GL_all.mean()), float(max(GL_all.std(), 1e-3)))  # env units
+    pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats, r_stats, value_stats)
+    pr = pr.to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
     std_o = torch.as_tensor(norm.std[o], device=device)
     val_tokens, val_pad, val_valid = to(val_chunk)
@@ -432,7 +435,11 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         if cfg.prior.reads_seen:
             known = data.seen_features(lay, norm.unnormalize(tokens), rewards, later)
         acts = tokens[:, c, act] if cfg.prior.action_loss > 0 else None  # normalized
-        return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts)
+        current = None  # the current token's macro-action and G^(L), env units (value_loss)
+        if cfg.prior.value_loss > 0:
+            now = norm.unnormalize(tokens[:, c])
+            current = (now[:, act], now[:, lay.GL])
+        return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts, current)
 
     def pr_step(net, rng, gen, B):
         idx = sampler.sample_index(B, rng)

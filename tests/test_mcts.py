@@ -35,8 +35,9 @@ class Fake:
     def greedy(self, node):
         return torch.zeros(node["obs"].shape[0], 1, dtype=torch.long)
 
-    def current_return(self, node, stacks):
-        return self._v(stacks[..., 0]), stacks
+    def current_return(self, node, stacks, source="code"):
+        v = self._v(stacks[..., 0])
+        return (v if source == "code" else -v), stacks  # value=context: the reverse order
 
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
         return (u * self.K).long()
@@ -322,6 +323,49 @@ def test_root_greedy_puts_the_greedy_stack_among_the_root_candidates():
     assert (first(tree)[:, 0] == 0).all() and not (first(plain) == 0).any()
     # the sampled candidates are the same draws as without it
     assert torch.equal(model.calls[0], plain_model.calls[0])
+
+
+def test_prior_weight_discounts_what_the_prior_finds_unlikely():
+    # codes that remember a high G^(L) are the prior's unlikely ones (value = -logp)
+    rng = np.random.default_rng(4)
+    logp = -rng.exponential(3.0, size=997)
+    model = Fake(-logp, logp)
+    obs, ctx, pad = roots(2)
+    c = cfg(tree_depth=1)
+    plain = mcts.build_tree(model, obs, ctx, pad, c, gens([0, 1]))
+    weighted = mcts.build_tree(
+        model, obs, ctx, pad, cfg(tree_depth=1, prior_weight=2.0), gens([0, 1])
+    )
+    assert torch.equal(model.calls[0], model.calls[1])  # the same candidates
+    cand = model.calls[0][..., 0]  # (2, 16)
+    l = model.logp[cand % 997].float()
+    for r in range(2):
+        on = weighted.valid[r] & (weighted.level == 1)
+        # each kept child's G^(L) and score: remembered G^(L) + 2 (l - max l), exactly
+        k = torch.from_numpy(weighted.stack[r, on, 0])
+        want = model._v(k) + 2.0 * (model.logp[k % 997].float() - l[r].max())
+        assert torch.allclose(torch.from_numpy(weighted.GL[r, on]), want)
+        assert torch.allclose(torch.from_numpy(weighted.score[r, on]), want)
+        # plain keeps the unlikely stacks (high G^(L)); weighted keeps the likely ones
+        lp = lambda t: model.logp[t.stack[r, t.valid[r] & (t.level == 1), 0] % 997].mean()
+        assert lp(weighted) > lp(plain)
+    assert (mcts.prior_penalty(l) <= 0).all() and (mcts.prior_penalty(l).amax(1) == 0).all()
+
+
+def test_value_context_scores_with_the_models_context_return():
+    model = Fake(np.random.default_rng(5).normal(size=997))
+    obs, ctx, pad = roots(2)
+    code = mcts.build_tree(model, obs, ctx, pad, cfg(tree_depth=1), gens([0, 1]))
+    read = mcts.build_tree(model, obs, ctx, pad, cfg(tree_depth=1, value="context"), gens([0, 1]))
+    on = lambda t: t.valid & (t.level == 1)
+    # the same candidates; each kept child's G^(L) is the context read-out's (Fake: -value)
+    assert torch.equal(model.calls[0], model.calls[1])
+    for r in range(2):
+        k = torch.from_numpy(read.stack[r, on(read)[r], 0])
+        np.testing.assert_allclose(read.GL[r, on(read)[r]], -model._v(k).numpy(), rtol=1e-6)
+        worst_kept = read.GL[r, on(read)[r]].min()
+        assert (-model._v(model.calls[0][r, :, 0]).numpy() >= worst_kept - 1e-6).sum() == len(k)
+    assert not np.array_equal(code.stack[:, 1:], read.stack[:, 1:])
 
 
 def test_compare_reads_booleans():

@@ -1,3 +1,4 @@
+import dataclasses
 import itertools
 import math
 
@@ -371,6 +372,79 @@ def test_action_loss_is_a_read_out_of_the_current_state_that_hears_the_context()
         out["loss"].backward()
         opt.step()
     assert out["action_mse"].item() < 0.1  # from ~1: the state carries the context's code
+
+
+def test_value_loss_reads_the_return_from_the_context_and_the_actions():
+    """``value_loss``: ``loss = nll + w * value_mse`` of an MLP read-out of (the current
+    state, the current macro-action); trained on a G^(L) that is the first action (+-1) times
+    a sign only the context's codes tell, it learns it (so it hears the context, not only
+    the actions), in env units."""
+    with pytest.raises(ValueError, match="action_size"):
+        prior.build(tiny(value_loss=1.0))
+    torch.manual_seed(0)
+    cfg = tiny(value_loss=2.0, action_size=3)
+    model = prior.build(cfg, value_stats=(5.0, 2.0))
+    assert not hasattr(prior.build(tiny()), "value_head")
+    c = cfg.context_len
+    pad, obs = torch.zeros(128, c + 2, dtype=torch.bool), torch.zeros(128, 2)
+
+    def batch():  # G^(L) = 5 + 2 * (+-1 told only by the context codes' parity) * (first action)
+        codes, acts = torch.randint(8, (128, c + 2, 2)), torch.randint(2, (128, 3)) * 2.0 - 1
+        bit = torch.randint(2, (128, 1))
+        codes[:, :c, 0] = codes[:, :c, 0] // 2 * 2 + bit
+        return codes, acts, 5.0 + 2.0 * (bit[:, 0] * 2.0 - 1) * acts[:, 0]
+
+    codes, acts, GL = batch()
+    mask = ~pad
+    mask[0, c] = False  # a padded current token counts for nothing
+    with pytest.raises(ValueError, match="value loss"):
+        prior.loss(model, codes, pad, obs, mask)
+    out = prior.loss(model, codes, pad, obs, mask, current=(acts, GL))
+    h = model.states(codes, pad, obs)[:, c]
+    want = prior.value_mse(model.value_z(h, acts), GL, (5.0, 2.0), mask[:, c].float())
+    torch.testing.assert_close(out["value_mse"], want)
+    torch.testing.assert_close(out["loss"], out["nll"] + 2.0 * want)
+    torch.testing.assert_close(model.context_value(h, acts), model.value_z(h, acts) * 2 + 5)
+    opt = torch.optim.Adam(model.parameters(), 3e-3)
+    for _ in range(300):
+        codes, acts, GL = batch()
+        out = prior.loss(model, codes, pad, obs, ~pad, current=(acts, GL))
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    assert out["value_mse"].item() < 0.2  # from ~1: neither input alone tells the sign
+    # the same actions after the other context sign are predicted the other way
+    flipped = codes.clone()
+    flipped[:, :c, 0] = flipped[:, :c, 0] ^ 1
+    with torch.no_grad():
+        v = model.context_value(model.states(codes, pad, obs)[:, c], acts)
+        w = model.context_value(model.states(flipped, pad, obs)[:, c], acts)
+    assert ((v - 5) * (w - 5) < 0).float().mean() > 0.9
+
+
+def test_the_planner_reads_the_value_read_out_of_the_candidates_decoded_actions():
+    """``current_return(source="context")``: the read-out of the node's state and each
+    candidate's decoded, clipped macro-action; the outcomes decode the same either way; a
+    prior without the read-out is a clear error."""
+    torch.manual_seed(0)
+    model = tiny_latent_model(obs_dim=3, act_dim=2, macro_len=2, context_len=2, codebook_size=8)
+    obs, ctx, pad = torch.randn(4, 3), torch.randint(8, (4, 2, 2)), torch.zeros(4, 2).bool()
+    stacks, outcomes = torch.randint(8, (4, 5, 2)), torch.randint(8, (4, 5, 3, 2))
+    with pytest.raises(ValueError, match="--prior.value-loss"):
+        model.current_return(model.node(obs, ctx, pad), stacks, source="context")
+    cfg = dataclasses.replace(model.prior.cfg, value_loss=1.0, action_size=4)
+    model.prior = prior.build(cfg, value_stats=(3.0, 2.0)).eval()
+    node = model.node(obs, ctx, pad)
+    code, cache = model.current_return(node, stacks)
+    value, cache2 = model.current_return(node, stacks, source="context")
+    acts = model.decode_current(node, stacks)["actions"].flatten(-2)  # clipped
+    want = model.prior.context_value(node["h"].unsqueeze(1).expand(-1, 5, -1), acts)
+    torch.testing.assert_close(value, want)
+    assert not torch.allclose(value, code)
+    for a, b in zip(
+        model.decode_next(node, cache, outcomes), model.decode_next(node, cache2, outcomes)
+    ):
+        torch.testing.assert_close(a, b)
 
 
 def test_depth_weights_weigh_each_depths_nll_in_the_loss():

@@ -137,14 +137,22 @@ def test_an_averaged_prior_is_what_evaluation_plans_with(tiny_data, tmp_path):
         config.export_run(run, tmp_path / "x", "mean")
 
 
-def test_a_prior_with_the_action_loss_trains_logs_and_plans(tiny_data, tmp_path, capsys):
-    flags = ("--prior.action-loss", "1", "--eval.regimes", "0")
+def test_a_prior_with_the_action_and_value_read_outs_trains_logs_and_plans(
+    tiny_data, tmp_path, capsys
+):
+    flags = ("--prior.action-loss", "1", "--prior.value-loss", "1", "--eval.regimes", "0")
+    flags += ("--planner.value", "context")  # the evaluation plans with the read-out
     run = train.main(train.parse(tiny_args(tiny_data, tmp_path, *flags)))[0]
     cfg = config.load_run(run).cfg
     assert cfg.prior.action_loss == 1.0 and cfg.prior.action_size == cfg.macro_len * 3
     ck = torch.load(run / "prior.pt", weights_only=True)
     assert "act_head.weight" in ck["model"]["model"]
-    assert "action_mse" in capsys.readouterr().out  # the validation line reports it
+    assert "value_head.0.weight" in ck["model"]["model"]
+    mean, std = ck["model"]["model"]["value_stats"].tolist()
+    assert mean != 0.0 and std > 0  # the data's G^(L) stats, not the defaults (0, 1)
+    assert std != 1.0
+    out = capsys.readouterr().out
+    assert "action_mse" in out and "value_mse" in out  # the validation line reports both
     assert (run / "eval/results.json").is_file()
 
 
