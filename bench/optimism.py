@@ -15,7 +15,9 @@ stack (the tree's ``GL`` for it) with the G^(L) the env then paid over its L ste
 (``data.macro_returns``, discounted as in the data; decisions whose L steps the episode's end
 cuts are left out). The optimism of a setting is the mean of predicted − paid over its
 decisions (± SE over episodes, each episode's mean first); a search that exploits what the
-codes remember shows it larger than the prior's greedy stack (H = 0) does.
+codes remember shows it larger than the prior's greedy stack (H = 0) does. For a prior with
+the value read-out (``--prior.value-loss``) the read-out's G^(L) of the same stacks (what
+``--compare value=context`` scores them with) is set against the paid one as well.
 
 Shapes: ``R`` running episodes, ``D`` code depth, ``T`` the env's horizon.
 """
@@ -53,13 +55,18 @@ class OptimismConfig:
     <checkpoint>/eval/optimism/<settings>/seed<seed>)."""
 
 
-def chosen_returns(run: config.Run, decision) -> np.ndarray:
-    """The decoder's G^(L) ``(R,)`` (env units) of each executed stack ``(R, D)``, from the
-    decision's own context: what the tree scored the chosen root child with."""
+def chosen_returns(run: config.Run, decision) -> dict:
+    """The G^(L) ``(R,)`` (env units) of each executed stack ``(R, D)``, from the decision's
+    own context: ``code``, what the decoder reads from the stack (what the tree scored the
+    chosen root child with), and for a prior with the value read-out (``--prior.value-loss``)
+    ``context``, what the read-out predicts (what ``value=context`` scores it with)."""
     m = run.model
     node = m.node(decision.obs, decision.codes, decision.pad, decision.seen)
-    GL, _ = m.current_return(node, decision.plan.stack[:, None])
-    return GL[:, 0].cpu().numpy()
+    stack = decision.plan.stack[:, None]
+    out = {"code": m.current_return(node, stack)[0][:, 0].cpu().numpy()}
+    if hasattr(m.prior, "value_head"):
+        out["context"] = m.current_return(node, stack, source="context")[0][:, 0].cpu().numpy()
+    return out
 
 
 def paid_returns(rewards: np.ndarray, lengths: np.ndarray, slot, t: int, gamma: float, L: int):
@@ -83,27 +90,28 @@ def optimism(run: config.Run, slots, seeds, label: str, max_steps: int = 0) -> d
     record = lambda live, t, d: rows.append((live.copy(), t, chosen_returns(run, d)))
     ep = evaluate.run_episodes(run, slots, seeds, pcfg, max_steps, desc=label, on_decision=record)
     L, gamma = run.cfg.macro_len, run.cfg.gamma
-    epi, pred, paid = [], [], []
+    epi, paid, pred = [], [], {k: [] for k in rows[0][2]} if rows else {"code": []}
     for live, t, gl in rows:
         p = paid_returns(ep["rewards"], ep["lengths"], live, t, gamma, L)
         ok = ~np.isnan(p)
         epi += live[ok].tolist()
-        pred += gl[ok].tolist()
         paid += p[ok].tolist()
-    epi, pred, paid = np.array(epi), np.array(pred), np.array(paid)
-    gap = np.array([(pred - paid)[epi == i].mean() for i in np.unique(epi)])
+        for k, v in gl.items():
+            pred[k] += v[ok].tolist()
+    epi, paid = np.array(epi), np.array(paid)
     score = envs.normalized_score(run.cfg.env, ep["returns"])
-    return {
-        "score": float(score.mean()),
-        "score_se": evaluate.standard_error(score),
-        "predicted": float(pred.mean()),
-        "paid": float(paid.mean()),
-        "optimism": float(gap.mean()),
-        "optimism_se": evaluate.standard_error(gap),
-        "corr": float(np.corrcoef(pred, paid)[0, 1]) if len(pred) > 2 else float("nan"),
-        "decisions": int(len(pred)),
-        "optimism_per_episode": gap.tolist(),
-    }
+    out = {"score": float(score.mean()), "score_se": evaluate.standard_error(score),
+           "paid": float(paid.mean()), "decisions": int(len(paid))}  # fmt: skip
+    for k, v in pred.items():  # code: the decoder's G^(L); context: the value read-out's
+        v = np.array(v)
+        gap = np.array([(v - paid)[epi == i].mean() for i in np.unique(epi)])
+        pre = "" if k == "code" else "context_"
+        out[pre + "predicted"] = float(v.mean())
+        out[pre + "optimism"] = float(gap.mean())
+        out[pre + "optimism_se"] = evaluate.standard_error(gap)
+        out[pre + "corr"] = float(np.corrcoef(v, paid)[0, 1]) if len(v) > 2 else float("nan")
+        out[pre + "optimism_per_episode"] = gap.tolist()
+    return out
 
 
 def main(args: OptimismConfig) -> dict:
@@ -127,6 +135,13 @@ def main(args: OptimismConfig) -> dict:
     md += [f"| {k} | {v['score']:.1f} ± {v['score_se']:.1f} | {v['predicted']:.2f} | "
            f"{v['paid']:.2f} | {v['optimism']:+.2f} ± {v['optimism_se']:.2f} | {v['corr']:.2f} |"
            for k, v in res.items()]  # fmt: skip
+    if any("context_predicted" in v for v in res.values()):  # the prior's value read-out
+        md += ["", "The prior's value read-out (`--prior.value-loss`) of the same stacks:", "",
+               "| setting | read-out G^(L) | paid G^(L) | read-out optimism | corr |",
+               "|---|---|---|---|---|"]  # fmt: skip
+        md += [f"| {k} | {v['context_predicted']:.2f} | {v['paid']:.2f} | "
+               f"{v['context_optimism']:+.2f} ± {v['context_optimism_se']:.2f} | "
+               f"{v['context_corr']:.2f} |" for k, v in res.items()]  # fmt: skip
     text = "\n".join(md) + "\n"
     print(text)
     sub = evaluate.folder_name(args.compare)  # one folder per list of settings, as evaluate's

@@ -17,6 +17,7 @@ import data
 import envs
 import evaluate
 import mcts
+import prior
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,11 +92,26 @@ def test_optimism_sets_the_executed_stacks_decoded_return_against_the_paid_one(t
         kids = tree.children(np.zeros(len(live), dtype=np.int64))
         for i, k in enumerate(kids):
             hit = [j for j in k if tree.valid[i, j] and (tree.stack[i, j] == stack[i]).all()]
-            seen.append((op.chosen_returns(run, d)[i], tree.GL[i, hit[0]]))
+            seen.append((op.chosen_returns(run, d)[source][i], tree.GL[i, hit[0]]))
 
+    source = "code"
     evaluate.run_episodes(run, [0.0, 5.0], [0, 1], pcfg, 9, on_decision=check)
     assert len(seen) == 2 * 3
     np.testing.assert_allclose(*np.array(seen).T, rtol=1e-5, atol=1e-5)
+    # with a value read-out (random weights here) and value=context, what the tree scored the
+    # executed child with is the read-out's G^(L), and the bench reports both
+    plain = run.model.prior
+    cfg = dataclasses.replace(plain.cfg, value_loss=1.0, action_size=run.cfg.macro_len * 3)
+    run.model.prior = prior.build(cfg).eval()
+    run.model.prior.load_state_dict(plain.state_dict(), strict=False)
+    source, seen[:] = "context", []
+    pcfg = dataclasses.replace(pcfg, value="context")
+    evaluate.run_episodes(run, [0.0, 5.0], [0, 1], pcfg, 9, on_decision=check)
+    np.testing.assert_allclose(*np.array(seen).T, rtol=1e-5, atol=1e-5)
+    two = op.optimism(run, [0.0], [0], "value=context", 9)
+    assert np.isfinite(two["context_optimism"]) and np.isfinite(two["optimism"])
+    assert two["context_predicted"] != two["predicted"]
+    run.model.prior = plain
     res = op.main(op.OptimismConfig(str(tiny_run), episodes=1))
     assert list(res) == ["tree_depth=3", "tree_depth=0"]
     for v in res.values():
