@@ -64,10 +64,10 @@ class PlannerConfig:
     """How a candidate is scored: full (``G^(L) + gamma^L G(next)``) | gl-only (``G^(L)``,
     no next-token value) | blind (the full scores shuffled among each node's candidates
     before keep and backup: an ablation that leaves the tree's shape, prior and visit
-    machinery intact but removes what the value says) | context (full, with the G^(L) the
-    prior's value read-out predicts from the node's context and the candidate's decoded
-    actions instead of the one its code remembers; a prior trained with
-    ``--prior.value-loss``)."""
+    machinery intact but removes what the value says) | context (the score is the return-to-go
+    G and the edge's reward the G^(L) that the prior's value read-out predicts from the
+    node's context and the candidate's decoded actions, instead of what the candidate's code
+    and its sampled outcomes remember; a prior trained with ``--prior.value-loss``)."""
     act_depth: int = 0
     """Decode the executed macro-action from the first ``act_depth`` codes of the chosen
     stack (0 = all D). The finer residual codes of expert data mostly carry the behaviour's
@@ -131,8 +131,9 @@ class PlannerModel(Protocol):
         """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and an
         opaque state of those candidates for ``decode_next`` (the real model: the decoder's
         keys / values after them, so the outcomes never decode a candidate again).
-        ``source="context"`` (``value=context`` only): the G^(L) predicted from the node's
-        context and the candidate's actions, not the one its code remembers."""
+        ``source="context"`` (``value=context`` only): (G^(L), G) ``(P, S)`` each in place
+        of the G^(L), predicted from the node's context and the candidate's actions, not
+        what its code remembers."""
 
     def sample_outcomes(self, node, stacks, n: int, u, temperature, top):
         """n next-step stacks per candidate ``(P, S, n, D)``; u ``(P, S, n, D)``."""
@@ -235,13 +236,15 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     prior, decoded. -> score ``mean_n(G^(L) + gamma^L G(next))`` ``(P, S)``, G^(L) ``(P, S)``,
     G(next) ``(P, S, N)``, next observations ``(P, S, N, obs_dim)``."""
     if cfg.value == "context":  # NOTE(deviation): not the paper's (off by default)
-        GL, current = model.current_return(node, stacks, source="context")
+        (GL, Q), current = model.current_return(node, stacks, source="context")
     else:
         GL, current = model.current_return(node, stacks)
     outcomes = model.sample_outcomes(
         node, stacks, u.shape[2], u, cfg.sample_temperature, cfg.sample_top
     )
     G_next, obs_next = model.decode_next(node, current, outcomes)
+    if cfg.value == "context":  # the outcomes give the children's observations only
+        return Q, GL, G_next, obs_next
     if cfg.value == "gl-only":
         return GL, GL, G_next, obs_next
     # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next

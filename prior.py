@@ -22,7 +22,7 @@ Paper: Sec. 3.2 "Temporal Prior over Residual Code Stacks" (the factorization
   earned in beside the first).
 * Optional loss terms, not in the paper: ``action_loss`` (a linear read-out of the current
   state regressing the data's macro-action), ``value_loss`` (an MLP read-out of the current
-  state and the macro-action regressing its G^(L): the planner's ``value=context``) and
+  state and the macro-action regressing its G^(L) and G: the planner's ``value=context``) and
   ``depth_weights`` (per-depth NLL weights).
 
 Shapes: ``B`` (or ``N``) rows, ``T = c + 2`` macro positions, ``D`` depth, ``K`` codebook size,
@@ -85,10 +85,11 @@ class PriorConfig:
     ``value_loss`` > 0)."""
     value_loss: float = 0.0
     """Weight of an auxiliary loss: a value read-out of (the current position's trunk state,
-    the data's macro-action there in env units) regresses that token's G^(L), so the return
-    a planner scores a candidate with comes from the context and the candidate's actions,
-    not from what the candidate's code remembers (``--planner.value context``; DESIGN.md
-    "Score and backup"; 0: the paper's L_prior only)."""
+    the data's macro-action there in env units) regresses that token's G^(L) and G (its
+    return-to-go), so the returns a planner scores a candidate with come from the context
+    and the candidate's actions, not from what the candidate's code (and the outcomes the
+    prior continues it with) remember (``--planner.value context``; DESIGN.md "Score and
+    backup"; 0: the paper's L_prior only)."""
     depth_weights: tuple[float, ...] = ()
     """Weight of each depth's NLL in the loss, one number or one per depth (empty: all 1,
     the paper's L_prior). Less weight on the finer depths, which on expert data mostly code
@@ -224,7 +225,7 @@ class Prior(nn.Module):
         obs_std=None,
         gl_stats=(0.0, 1.0),
         r_stats=(0.0, 1.0),
-        value_stats=(0.0, 1.0),
+        value_stats=((0.0, 0.0), (1.0, 1.0)),
     ):
         super().__init__()
         self.cfg = cfg
@@ -268,9 +269,9 @@ class Prior(nn.Module):
             # to; this read-out (off by default) predicts it from the context and the
             # candidate's actions instead (planner value=context)
             self.value_head = nn.Sequential(
-                nn.Linear(w + cfg.action_size, w), nn.GELU(), nn.Linear(w, 1)
+                nn.Linear(w + cfg.action_size, w), nn.GELU(), nn.Linear(w, 2)
             )
-            # mean and std of the data's G^(L), env units: the read-out's standardization
+            # means and stds of the data's (G^(L), G), env units: the read-out's scale
             self.register_buffer("value_stats", torch.tensor(value_stats, dtype=torch.float32))
 
     def seen_features(self, seen, pad, start: int):
@@ -354,7 +355,7 @@ class Prior(nn.Module):
         (``seen`` ``(B, T, S)``: the tokens' [G^(L), o, r_1..r_L, o_2..o_L], env units,
         for a prior that reads it); with ``read_actions`` also the action read-out of the current
         position ``(B, action_size)`` (``action_loss``), with ``actions`` ``(B, action_size)``
-        (env units) also the standardized value read-out ``(B,)`` of the current position and
+        (env units) also the standardized value read-out ``(B, 2)`` of the current position and
         those actions (``value_loss``). The read-outs are in the forward so that a
         DistributedDataParallel wrapper syncs their gradients."""
         h = self.states(codes, pad, obs, seen)
@@ -368,14 +369,16 @@ class Prior(nn.Module):
 
     def value_z(self, h, actions) -> torch.Tensor:
         """The value read-out, standardized: states h ``(..., w)`` and macro-actions
-        ``(..., L x act_dim)`` in env units -> ``(...)``."""
-        return self.value_head(torch.cat([h, actions.to(h.dtype)], -1)).squeeze(-1)
+        ``(..., L x act_dim)`` in env units -> (G^(L), G) ``(..., 2)``."""
+        return self.value_head(torch.cat([h, actions.to(h.dtype)], -1))
 
-    def context_value(self, h, actions) -> torch.Tensor:
-        """The G^(L) the value read-out predicts, env units ``(...)``, for states h ``(..., w)``
-        and macro-actions ``(..., L x act_dim)`` in env units (``value_loss``)."""
+    def context_value(self, h, actions):
+        """The G^(L) and G (return-to-go) the value read-out predicts, env units, each
+        ``(...)``, for states h ``(..., w)`` and macro-actions ``(..., L x act_dim)`` in env
+        units (``value_loss``)."""
         mean, std = self.value_stats
-        return self.value_z(h, actions).float() * std + mean
+        x = self.value_z(h, actions).float() * std + mean
+        return x[..., 0], x[..., 1]
 
     def states(self, codes, pad, obs, seen=None) -> torch.Tensor:
         """Teacher-forced trunk states ``(B, T, w)``: ``h[:, t]`` predicts the stack at t."""
@@ -476,12 +479,13 @@ def build(
     obs_std=None,
     gl_stats=(0.0, 1.0),
     r_stats=(0.0, 1.0),
-    value_stats=(0.0, 1.0),
+    value_stats=((0.0, 0.0), (1.0, 1.0)),
 ) -> Prior:
     """The stage-2 model of ``cfg``; ``obs_mean`` / ``obs_std`` normalize its observation,
     ``gl_stats`` / ``r_stats`` (``return_stats`` of the data's G^(L) / per-step rewards) the
     context rewards it reads with ``context_returns`` / ``context_rewards``, ``value_stats``
-    (the data's G^(L) mean and std, env units) the value read-out's target (``value_loss``)."""
+    (the means and the stds of the data's G^(L) and G, env units) the value read-out's
+    targets (``value_loss``)."""
     return Prior(cfg, obs_mean, obs_std, gl_stats, r_stats, value_stats)
 
 
@@ -498,10 +502,10 @@ def action_mse(pred, target, mask) -> torch.Tensor:
 
 
 def value_mse(z, returns, stats, mask) -> torch.Tensor:
-    """Mean squared error of the standardized value read-out z ``(B,)`` against the G^(L)
-    ``returns`` ``(B,)`` (env units; ``stats`` their mean and std) over the real rows
-    ``mask`` ``(B,)``."""
-    err = (z.float() - (returns - stats[0]) / stats[1]).pow(2) * mask
+    """Mean squared error (over rows and both fields) of the standardized value read-out z
+    ``(B, 2)`` against ``returns`` = (G^(L), G) ``(B, 2)`` (env units; ``stats`` their means
+    and stds ``(2, 2)``) over the real rows ``mask`` ``(B,)``."""
+    err = (z.float() - (returns - stats[0]) / stats[1]).pow(2).mean(-1) * mask
     return err.sum() / mask.sum().clamp(min=1)
 
 
@@ -511,7 +515,8 @@ def loss(model, codes, pad, obs, mask, seen=None, actions=None, current=None) ->
     the tokens' [G^(L), o, r_1..r_L, o_2..o_L] in env units (read only by a prior that reads
     them, ``reads_seen``); actions ``(B, L * act_dim)`` the current token's
     macro-action, normalized (read only with ``action_loss``); current = (its macro-action
-    ``(B, L * act_dim)``, its G^(L) ``(B,)``), env units (read only with ``value_loss``).
+    ``(B, L * act_dim)``, its (G^(L), G) ``(B, 2)``), env units (read only with
+    ``value_loss``).
     -> ``prior_nll``'s dict and ``loss``, what to minimize: the NLL (over depths weighted by
     ``depth_weights``), plus ``action_loss`` times ``action_mse`` and ``value_loss`` times
     ``value_mse``."""
@@ -523,7 +528,7 @@ def loss(model, codes, pad, obs, mask, seen=None, actions=None, current=None) ->
     if read_a and actions is None:
         raise ValueError("this prior has an action loss: pass the current actions")
     if read_v and current is None:
-        raise ValueError("this prior has a value loss: pass the current actions and G^(L)")
+        raise ValueError("this prior has a value loss: pass the current actions, G^(L) and G")
     logits, *read = model(codes, pad, obs, seen, read_a, current[0] if read_v else None)
     out = nll_loss(logits, codes, mask, cfg)
     now = mask[:, cfg.context_len].float()
@@ -628,8 +633,8 @@ class LatentModel:
         """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and what
         ``decode_next`` continues from: the decoder's cache after the candidates. ``source``
         ``code``: the G^(L) the decoder reads from the stack (the paper's); ``context``: the
-        prior's value read-out of the node's state and the stack's decoded actions
-        (``value_loss``; planner ``value=context``)."""
+        prior's value read-out of the node's state and the stack's decoded actions, (G^(L),
+        G) each ``(P, S)`` in place of the G^(L) (``value_loss``; planner ``value=context``)."""
         f, cache = self._decode(node, stacks.unsqueeze(2))
         if source == "code":
             return f["GL"][:, :, 0], cache

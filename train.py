@@ -416,8 +416,8 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     tab = sampler.table
     gl_stats = prior.return_stats(tab.GL[tab.token_rows()])
     r_stats = prior.return_stats(tab.rew[tab.step_rows()])
-    GL_all = tab.GL[tab.token_rows()]
-    value_stats = (float(GL_all.mean()), float(max(GL_all.std(), 1e-3)))  # env units
+    both = np.stack([tab.GL[tab.token_rows()], tab.G[tab.token_rows()]], -1)  # env units
+    value_stats = (both.mean(0).tolist(), np.maximum(both.std(0), 1e-3).tolist())
     pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats, r_stats, value_stats)
     pr = pr.to(device)
     mean_o = torch.as_tensor(norm.mean[o], device=device)
@@ -435,10 +435,10 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
         if cfg.prior.reads_seen:
             known = data.seen_features(lay, norm.unnormalize(tokens), rewards, later)
         acts = tokens[:, c, act] if cfg.prior.action_loss > 0 else None  # normalized
-        current = None  # the current token's macro-action and G^(L), env units (value_loss)
+        current = None  # the current token's macro-action, G^(L) and G, env units (value_loss)
         if cfg.prior.value_loss > 0:
             now = norm.unnormalize(tokens[:, c])
-            current = (now[:, act], now[:, lay.GL])
+            current = (now[:, act], torch.stack([now[:, lay.GL], now[:, lay.G]], -1))
         return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts, current)
 
     def pr_step(net, rng, gen, B):

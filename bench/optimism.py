@@ -65,7 +65,8 @@ def chosen_returns(run: config.Run, decision) -> dict:
     stack = decision.plan.stack[:, None]
     out = {"code": m.current_return(node, stack)[0][:, 0].cpu().numpy()}
     if hasattr(m.prior, "value_head"):
-        out["context"] = m.current_return(node, stack, source="context")[0][:, 0].cpu().numpy()
+        GL = m.current_return(node, stack, source="context")[0][0]  # (its G^(L), G)
+        out["context"] = GL[:, 0].cpu().numpy()
     return out
 
 

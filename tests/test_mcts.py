@@ -36,8 +36,8 @@ class Fake:
         return torch.zeros(node["obs"].shape[0], 1, dtype=torch.long)
 
     def current_return(self, node, stacks, source="code"):
-        v = self._v(stacks[..., 0])
-        return (v if source == "code" else -v), stacks  # value=context: the reverse order
+        v = self._v(stacks[..., 0])  # value=context: G^(L) -v, G -2v (the reverse order)
+        return (v if source == "code" else (-v, -2 * v)), stacks
 
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
         return (u * self.K).long()
@@ -363,6 +363,7 @@ def test_value_context_scores_with_the_models_context_return():
     for r in range(2):
         k = torch.from_numpy(read.stack[r, on(read)[r], 0])
         np.testing.assert_allclose(read.GL[r, on(read)[r]], -model._v(k).numpy(), rtol=1e-6)
+        np.testing.assert_allclose(read.score[r, on(read)[r]], -2 * model._v(k).numpy(), 1e-6)
         worst_kept = read.GL[r, on(read)[r]].min()
         assert (-model._v(model.calls[0][r, :, 0]).numpy() >= worst_kept - 1e-6).sum() == len(k)
     assert not np.array_equal(code.stack[:, 1:], read.stack[:, 1:])

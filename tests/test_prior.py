@@ -383,16 +383,18 @@ def test_value_loss_reads_the_return_from_the_context_and_the_actions():
         prior.build(tiny(value_loss=1.0))
     torch.manual_seed(0)
     cfg = tiny(value_loss=2.0, action_size=3)
-    model = prior.build(cfg, value_stats=(5.0, 2.0))
+    stats = ((5.0, 20.0), (2.0, 4.0))  # means, stds of (G^(L), G)
+    model = prior.build(cfg, value_stats=stats)
     assert not hasattr(prior.build(tiny()), "value_head")
     c = cfg.context_len
     pad, obs = torch.zeros(128, c + 2, dtype=torch.bool), torch.zeros(128, 2)
 
-    def batch():  # G^(L) = 5 + 2 * (+-1 told only by the context codes' parity) * (first action)
+    def batch():  # G^(L) = 5 + 2 s a_1, G = 20 - 4 s a_2; s = +-1 told by the context's codes
         codes, acts = torch.randint(8, (128, c + 2, 2)), torch.randint(2, (128, 3)) * 2.0 - 1
         bit = torch.randint(2, (128, 1))
         codes[:, :c, 0] = codes[:, :c, 0] // 2 * 2 + bit
-        return codes, acts, 5.0 + 2.0 * (bit[:, 0] * 2.0 - 1) * acts[:, 0]
+        s = bit[:, 0] * 2.0 - 1
+        return codes, acts, torch.stack([5.0 + 2.0 * s * acts[:, 0], 20 - 4 * s * acts[:, 1]], -1)
 
     codes, acts, GL = batch()
     mask = ~pad
@@ -401,12 +403,15 @@ def test_value_loss_reads_the_return_from_the_context_and_the_actions():
         prior.loss(model, codes, pad, obs, mask)
     out = prior.loss(model, codes, pad, obs, mask, current=(acts, GL))
     h = model.states(codes, pad, obs)[:, c]
-    want = prior.value_mse(model.value_z(h, acts), GL, (5.0, 2.0), mask[:, c].float())
+    z = model.value_z(h, acts)
+    want = ((z - (GL - torch.tensor(stats[0])) / torch.tensor(stats[1])) ** 2).mean(-1)[1:].mean()
     torch.testing.assert_close(out["value_mse"], want)
     torch.testing.assert_close(out["loss"], out["nll"] + 2.0 * want)
-    torch.testing.assert_close(model.context_value(h, acts), model.value_z(h, acts) * 2 + 5)
+    v = model.context_value(h, acts)
+    torch.testing.assert_close(v[0], z[:, 0] * 2 + 5)
+    torch.testing.assert_close(v[1], z[:, 1] * 4 + 20)
     opt = torch.optim.Adam(model.parameters(), 3e-3)
-    for _ in range(300):
+    for _ in range(500):
         codes, acts, GL = batch()
         out = prior.loss(model, codes, pad, obs, ~pad, current=(acts, GL))
         opt.zero_grad()
@@ -419,7 +424,8 @@ def test_value_loss_reads_the_return_from_the_context_and_the_actions():
     with torch.no_grad():
         v = model.context_value(model.states(codes, pad, obs)[:, c], acts)
         w = model.context_value(model.states(flipped, pad, obs)[:, c], acts)
-    assert ((v - 5) * (w - 5) < 0).float().mean() > 0.9
+    assert ((v[0] - 5) * (w[0] - 5) < 0).float().mean() > 0.9
+    assert ((v[1] - 20) * (w[1] - 20) < 0).float().mean() > 0.9
 
 
 def test_the_planner_reads_the_value_read_out_of_the_candidates_decoded_actions():
@@ -433,14 +439,15 @@ def test_the_planner_reads_the_value_read_out_of_the_candidates_decoded_actions(
     with pytest.raises(ValueError, match="--prior.value-loss"):
         model.current_return(model.node(obs, ctx, pad), stacks, source="context")
     cfg = dataclasses.replace(model.prior.cfg, value_loss=1.0, action_size=4)
-    model.prior = prior.build(cfg, value_stats=(3.0, 2.0)).eval()
+    model.prior = prior.build(cfg, value_stats=((3.0, 30.0), (2.0, 9.0))).eval()
     node = model.node(obs, ctx, pad)
     code, cache = model.current_return(node, stacks)
-    value, cache2 = model.current_return(node, stacks, source="context")
+    (GL, G), cache2 = model.current_return(node, stacks, source="context")
     acts = model.decode_current(node, stacks)["actions"].flatten(-2)  # clipped
     want = model.prior.context_value(node["h"].unsqueeze(1).expand(-1, 5, -1), acts)
-    torch.testing.assert_close(value, want)
-    assert not torch.allclose(value, code)
+    torch.testing.assert_close(GL, want[0])
+    torch.testing.assert_close(G, want[1])
+    assert not torch.allclose(GL, code)
     for a, b in zip(
         model.decode_next(node, cache, outcomes), model.decode_next(node, cache2, outcomes)
     ):

@@ -148,9 +148,8 @@ def test_a_prior_with_the_action_and_value_read_outs_trains_logs_and_plans(
     ck = torch.load(run / "prior.pt", weights_only=True)
     assert "act_head.weight" in ck["model"]["model"]
     assert "value_head.0.weight" in ck["model"]["model"]
-    mean, std = ck["model"]["model"]["value_stats"].tolist()
-    assert mean != 0.0 and std > 0  # the data's G^(L) stats, not the defaults (0, 1)
-    assert std != 1.0
+    (m_GL, m_G), (s_GL, s_G) = ck["model"]["model"]["value_stats"].tolist()
+    assert m_G > m_GL > 0 and s_G > s_GL > 0  # the data's (G^(L), G), not the defaults 0 / 1
     out = capsys.readouterr().out
     assert "action_mse" in out and "value_mse" in out  # the validation line reports both
     assert (run / "eval/results.json").is_file()
