@@ -63,13 +63,14 @@ def test_two_ranks_write_one_run_with_identical_parameters_and_codebooks(full_ru
         assert a == b == train.fingerprint_state(ck["model"]["model"])
 
 
-def test_the_priors_action_read_out_is_synced_across_ranks(d4rl_file, tmp_path):
-    """The read-out runs inside the prior's forward, so DDP averages its gradients too: the
-    ranks (which draw different batches) end with the same parameters."""
-    torchrun(*tiny(d4rl_file, tmp_path, "--prior.action-loss", "1"))
+def test_the_priors_read_outs_are_synced_across_ranks(d4rl_file, tmp_path):
+    """The action and value read-outs run inside the prior's forward, so DDP averages their
+    gradients too: the ranks (which draw different batches) end with the same parameters."""
+    torchrun(*tiny(d4rl_file, tmp_path, "--prior.action-loss", "1", "--prior.value-loss", "1"))
     (run,) = list(tmp_path.iterdir())
     ck = torch.load(run / "prior.pt", weights_only=True)
     assert "act_head.weight" in ck["model"]["model"]
+    assert "value_head.0.weight" in ck["model"]["model"]
     a, b = ck["fingerprints"]
     assert a == b == train.fingerprint_state(ck["model"]["model"])
 
