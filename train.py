@@ -414,9 +414,10 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
     lay = cfg.rqvae.layout
     c, o, act = cfg.context_len, lay.obs, lay.act
     tab = sampler.table
-    gl_stats = prior.return_stats(tab.GL[tab.token_rows()])
+    rows = tab.token_rows()
+    gl_stats = prior.return_stats(tab.GL[rows])
     r_stats = prior.return_stats(tab.rew[tab.step_rows()])
-    both = np.stack([tab.GL[tab.token_rows()], tab.G[tab.token_rows()]], -1)  # env units
+    both = np.stack([tab.GL[rows], tab.G[rows]], -1)  # env units
     value_stats = (both.mean(0).tolist(), np.maximum(both.std(0), 1e-3).tolist())
     pr = prior.build(cfg.prior, norm.mean[o], norm.std[o], gl_stats, r_stats, value_stats)
     pr = pr.to(device)
@@ -431,13 +432,16 @@ def fit(cfg: TrainConfig, episodes: list[data.Episode], ranks=None, device=None)
 
     def prior_batch(tokens, pad, valid, codes, rewards, later, net=pr):
         obs = tokens[:, c, o] * std_o + mean_o  # the current observation, env units
+        raw = None  # the tokens in env units, for what the prior reads beside its codes
+        if cfg.prior.reads_seen or cfg.prior.value_loss > 0:
+            raw = norm.unnormalize(tokens)
         known = None  # [G^(L), o, r_1..r_L, o_2..o_L] in env units, for a prior that reads them
         if cfg.prior.reads_seen:
-            known = data.seen_features(lay, norm.unnormalize(tokens), rewards, later)
+            known = data.seen_features(lay, raw, rewards, later)
         acts = tokens[:, c, act] if cfg.prior.action_loss > 0 else None  # normalized
         current = None  # the current token's macro-action, G^(L) and G, env units (value_loss)
         if cfg.prior.value_loss > 0:
-            now = norm.unnormalize(tokens[:, c])
+            now = raw[:, c]
             current = (now[:, act], torch.stack([now[:, lay.GL], now[:, lay.G]], -1))
         return pr_loss(net, codes, pad, obs, valid & ~pad, known, acts, current)
 
