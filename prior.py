@@ -635,6 +635,8 @@ class LatentModel:
         ``code``: the G^(L) the decoder reads from the stack (the paper's); ``context``: the
         prior's value read-out of the node's state and the stack's decoded actions, (G^(L),
         G) each ``(P, S)`` in place of the G^(L) (``value_loss``; planner ``value=context``)."""
+        if source not in ("code", "context"):
+            raise ValueError(f"current_return: source {source!r} is not 'code' or 'context'")
         f, cache = self._decode(node, stacks.unsqueeze(2))
         if source == "code":
             return f["GL"][:, :, 0], cache

@@ -448,6 +448,8 @@ def test_the_planner_reads_the_value_read_out_of_the_candidates_decoded_actions(
     torch.testing.assert_close(GL, want[0])
     torch.testing.assert_close(G, want[1])
     assert not torch.allclose(GL, code)
+    with pytest.raises(ValueError, match="'code' or 'context'"):
+        model.current_return(node, stacks, source="full")
     for a, b in zip(
         model.decode_next(node, cache, outcomes), model.decode_next(node, cache2, outcomes)
     ):
