@@ -153,7 +153,7 @@ class TrainConfig:
     optimizer, losses and code assignment); validation, stage 2's codes and planning stay
     fp32. Fast on a CPU with bf16 units (AMX / AVX512-BF16) and on GPUs (docs/benchmarks.md);
     the presets turn it on only there (``native_bf16``): a CPU without them emulates bf16,
-    13-26x slower than fp32."""
+    13-26x slower than fp32. Off in the tiny preset (width 32: the casts cost more)."""
     compile: bool = True
     """torch.compile each training step's losses (the same math, fused; seconds of
     compiling per stage; off under torchrun and in the tiny preset; docs/benchmarks.md)."""
@@ -239,7 +239,10 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         eval=EvalSettings(**p.get("eval", {})),
         **{k: v for k, v in p.items() if k not in ("stage1", "stage2", "eval")},
     )
-    cfg.bf16 = native_bf16(cfg.device)  # (docs/benchmarks.md: emulated bf16 is far slower)
+    # bf16 where it is native (docs/benchmarks.md: emulated bf16 is far slower), and not at the
+    # tiny preset's width 32, where the casts cost more than the matmuls gain (a tiny fit of
+    # the tests: 9 s fp32 against 11-14 s under bf16 on an AVX512-BF16 core)
+    cfg.bf16 = native_bf16(cfg.device) and preset != "tiny"
     if adroit and preset != "tiny":
         # the paper's Adroit planner (J = 4 completions, kappa 10 %, T = 1) over a D = 2 / 3
         # stack, so that completions differ and kappa keeps several root children

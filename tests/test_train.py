@@ -53,11 +53,17 @@ def test_the_default_precision_is_bf16_only_where_it_is_native(tiny_data, tmp_pa
                                                               capsys, units):  # fmt: skip
     """Emulated bf16 is 13-26x slower than fp32 (docs/benchmarks.md): on a CPU without bf16
     units the default is fp32 (config.json records it); --bf16 there trains in bf16 and
-    warns."""
+    warns. The tiny preset is fp32 on either (at width 32 the casts cost more)."""
     monkeypatch.setattr(config, "cpu_has_bf16", lambda: units)
-    run = train.main(train.parse(tiny_args(tiny_data, tmp_path / "a", "--skip-eval")))[0]
+    for preset in ("cpu", "paper"):
+        assert train.parse(["--env", "hopper", "--preset", preset]).bf16 is units
+    cpu_args = [a if a != "tiny" else "cpu" for a in tiny_args(tiny_data, tmp_path / "a")]
+    tiny = ["--stage1.steps", "4", "--stage2.steps", "4", "--rqvae.width", "32", "--rqvae.code-dim",
+            "16", "--prior.width", "32", "--no-compile", "--skip-eval"]  # fmt: skip
+    run = train.main(train.parse(cpu_args + tiny))[0]  # the cpu preset's default, shrunk
     assert json.loads((run / "config.json").read_text())["bf16"] is units
     assert "emulated" not in capsys.readouterr().out
+    assert not train.parse(tiny_args(tiny_data, tmp_path / "t")).bf16
     assert train.parse(tiny_args(tiny_data, tmp_path / "b", "--bf16")).bf16
     if not units:
         train.main(train.parse(tiny_args(tiny_data, tmp_path / "b", "--skip-eval", "--bf16")))
@@ -198,29 +204,39 @@ def cli(*args, cwd=ROOT):
     return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True)
 
 
-def test_bad_input_is_one_clear_error(tiny_data, tmp_path):
+def error_of(script, *args) -> str:
+    """The message of the error ``script``'s ``main`` (train / evaluate) stops with for the
+    command-line ``args``, in this process (the scripts' ``__main__`` prints it as one line
+    ``error: ...`` with a non-zero exit; the subprocess cases below check that once each)."""
+    with pytest.raises((ValueError, FileNotFoundError)) as e:
+        script.main((train.parse if script is train else evaluate.cli)(list(args)))
+    return str(e.value)
+
+
+def test_bad_input_is_one_clear_error(tiny_data, tmp_path, capsys):
     r = cli("train.py", "--env", "cheetah")
     assert r.returncode != 0 and "unknown env 'cheetah'" in r.stderr
-    r = cli("train.py", "--env", "hopper", "--dataset", str(tmp_path / "nope.hdf5"))
-    assert r.returncode != 0 and "does not exist" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = cli("evaluate.py", "--checkpoint", str(tmp_path / "missing"))
+    assert r.returncode != 0 and "missing" in r.stderr and "Traceback" not in r.stderr
+    assert "does not exist" in error_of(train, "--dataset", str(tmp_path / "nope.hdf5"))
     bad = tmp_path / "bad.hdf5"
     bad.write_bytes(b"not an hdf5 file at all")
-    r = cli("train.py", "--env", "hopper", "--dataset", str(bad), "--run-dir", str(tmp_path))
-    assert r.returncode != 0 and "not a readable HDF5 file" in r.stderr
+    msg = error_of(train, "--dataset", str(bad), "--run-dir", str(tmp_path))
+    assert "not a readable HDF5 file" in msg
     assert not list(tmp_path.glob("hopper__*"))  # no run directory was started
-    r = cli("train.py", "--env", "walker2d", "--preset", "tiny", "--data-dir", str(tiny_data),
-            "--dataset", data.local_id("hopper", "medium"), "--run-dir", str(tmp_path))  # fmt: skip
-    assert r.returncode != 0 and "size 11" in r.stderr and "walker2d" in r.stderr
-    r = cli("evaluate.py", "--checkpoint", str(tmp_path / "missing"))
-    assert r.returncode != 0 and "missing" in r.stderr
-    r = cli("train.py", "--preset", "huge")
-    assert r.returncode != 0 and "unknown preset 'huge'" in r.stderr
+    hopper_data = data.local_id("hopper", "medium")
+    msg = error_of(train, "--env", "walker2d", "--preset", "tiny", "--data-dir", str(tiny_data),
+                   "--dataset", hopper_data, "--run-dir", str(tmp_path))  # fmt: skip
+    assert "size 11" in msg and "walker2d" in msg
+    assert "unknown preset 'huge'" in error_of(train, "--preset", "huge")
     # sizes with one source are not flags of their own
-    r = cli("train.py", "--rqvae.context-len", "3")
-    assert r.returncode != 0 and "comes from --context-len" in r.stderr
-    r = cli("train.py", "--prior.depth=2")
-    assert r.returncode != 0 and "comes from --rqvae.depth" in r.stderr
-    shown = cli("train.py", "--help").stdout + cli("evaluate.py", "--help").stdout
+    assert "comes from --context-len" in error_of(train, "--rqvae.context-len", "3")
+    assert "comes from --rqvae.depth" in error_of(train, "--prior.depth=2")
+    for parse in (train.parse, evaluate.cli):
+        with pytest.raises(SystemExit):
+            parse(["--help"])
+    shown = capsys.readouterr().out
     assert "--rqvae.codebook-size" in shown and "--macro-len" in shown
     for flag in config.DERIVED:  # ... and --help does not list them
         assert f"--{flag} " not in shown, flag
