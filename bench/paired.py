@@ -13,10 +13,18 @@ names the ``evaluate.py`` command that makes it.
         --compare tree_depth=3 tree_depth=0 bc --out bench/results/paired.json
     python bench/paired.py --a runs/<A>:tree_depth=3 --b runs/<A>:bc=5 --compare-b bc=5 \
         --sets 0 2 3
+    python bench/paired.py --runs runs/<seed 0> runs/<seed 1> runs/<seed 2> --a tree_depth=3 \
+        --b bc=5 --compare tree_depth=3 tree_depth=0 bc=5 --sets 0 1
+
+With ``--runs`` (training seeds of one command), ``--a`` and ``--b`` are settings of each
+run: one pooled row per run, and ``over runs``, the mean of the runs' paired means +- its
+standard error over the runs (the training draw's spread, which the per-episode SE of one
+run does not hold).
 
 Shapes: ``n`` episodes per set (from the results files).
 """
 
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass
@@ -48,6 +56,9 @@ class PairedConfig:
     """The ``--eval.masked`` results of the runs."""
     out: str = ""
     """Also write the table as JSON here."""
+    runs: tuple[str, ...] = ()
+    """Run folders (e.g. training seeds): ``a`` / ``b`` are then settings of each, paired
+    within each run, then averaged over the runs (at least two)."""
 
 
 def split_column(spec: str) -> tuple[str, str]:
@@ -95,6 +106,26 @@ def paired_table(cfg: PairedConfig) -> dict:
             "rows": rows}  # fmt: skip
 
 
+def over_runs(cfg: PairedConfig) -> dict:
+    """``--runs``: each run's pooled paired row, and the mean over the runs +- SE over them."""
+    if len(cfg.runs) < 2 or ":" in cfg.a or ":" in cfg.b:
+        raise ValueError(
+            "--runs needs two or more run folders, and --a / --b as settings of each "
+            f"(e.g. --a tree_depth=3 --b bc=5), got --a {cfg.a!r} --b {cfg.b!r}"
+        )
+    rows = {}
+    for run in cfg.runs:
+        one = dataclasses.replace(cfg, a=f"{run}:{cfg.a}", b=f"{run}:{cfg.b}", runs=())
+        rows[Path(run).name] = paired_table(one)["rows"]["pooled"]
+    per = {k: np.array([r[k] for r in rows.values()]) for k in ("a", "b", "diff")}
+    se = evaluate.standard_error
+    rows["over runs"] = {"n": len(cfg.runs), "a": float(per["a"].mean()), "a_se": se(per["a"]),
+                         "b": float(per["b"].mean()), "b_se": se(per["b"]),
+                         "diff": float(per["diff"].mean()), "diff_se": se(per["diff"])}  # fmt: skip
+    return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),
+            "runs": list(cfg.runs), "rows": rows}  # fmt: skip
+
+
 def summary(x: np.ndarray, y: np.ndarray) -> dict:
     d = x - y
     se = evaluate.standard_error
@@ -112,7 +143,7 @@ def markdown(table: dict) -> str:
 
 
 def main(cfg: PairedConfig) -> dict:
-    table = paired_table(cfg)
+    table = over_runs(cfg) if cfg.runs else paired_table(cfg)
     print(markdown(table))
     if cfg.out:
         Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)

@@ -380,6 +380,21 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     (other / "results.json").write_text(json.dumps(res))
     with pytest.raises(ValueError, match="set 2.*different episodes"):
         paired.main(cfg)
+    # --runs: each run paired within itself (so b's set 2, on other episodes than a's, still
+    # pairs with itself), then the mean over the runs +- SE over them
+    both = (str(tmp_path / "a"), str(tmp_path / "b"))
+    many = paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare,
+                                           sets=(0, 2), runs=both))["rows"]  # fmt: skip
+    per = [np.concatenate([scores[r, s]["tree_depth=3"] - scores[r, s]["bc"] for s in (0, 2)])
+           for r in ("a", "b")]  # fmt: skip
+    np.testing.assert_allclose(many["a"]["diff"], per[0].mean())
+    means = np.array([d.mean() for d in per])
+    assert many["over runs"]["n"] == 2
+    np.testing.assert_allclose(many["over runs"]["diff"], means.mean())
+    np.testing.assert_allclose(many["over runs"]["diff_se"], means.std(ddof=1) / np.sqrt(2))
+    assert "over runs (2)" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="settings of each"):
+        paired.main(paired.PairedConfig(a=cfg.a, b="bc", runs=(str(tmp_path / "a"),) * 2))
 
 
 def test_goal_leak_probe_reads_the_goal_only_where_the_observation_carries_it():
