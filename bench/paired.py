@@ -117,11 +117,8 @@ def over_runs(cfg: PairedConfig) -> dict:
     for run in cfg.runs:
         one = dataclasses.replace(cfg, a=f"{run}:{cfg.a}", b=f"{run}:{cfg.b}", runs=())
         rows[Path(run).name] = paired_table(one)["rows"]["pooled"]
-    per = {k: np.array([r[k] for r in rows.values()]) for k in ("a", "b", "diff")}
-    se = evaluate.standard_error
-    rows["over runs"] = {"n": len(cfg.runs), "a": float(per["a"].mean()), "a_se": se(per["a"]),
-                         "b": float(per["b"].mean()), "b_se": se(per["b"]),
-                         "diff": float(per["diff"].mean()), "diff_se": se(per["diff"])}  # fmt: skip
+    # the runs' means as the samples (a run's mean difference is its a mean - its b mean)
+    rows["over runs"] = summary(*(np.array([r[k] for r in rows.values()]) for k in ("a", "b")))
     return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),
             "runs": list(cfg.runs), "rows": rows}  # fmt: skip
 

@@ -204,12 +204,12 @@ def cli(*args, cwd=ROOT):
     return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True)
 
 
-def error_of(script, *args) -> str:
-    """The message of the error ``script``'s ``main`` (train / evaluate) stops with for the
-    command-line ``args``, in this process (the scripts' ``__main__`` prints it as one line
-    ``error: ...`` with a non-zero exit; the subprocess cases below check that once each)."""
+def train_error(*args) -> str:
+    """The message of the error ``train.main`` stops with for the command-line ``args``, in
+    this process (``__main__`` prints it as one line ``error: ...`` with a non-zero exit; the
+    subprocess cases below check that once per script)."""
     with pytest.raises((ValueError, FileNotFoundError)) as e:
-        script.main((train.parse if script is train else evaluate.cli)(list(args)))
+        train.main(train.parse(list(args)))
     return str(e.value)
 
 
@@ -219,20 +219,20 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path, capsys):
     assert "Traceback" not in r.stderr
     r = cli("evaluate.py", "--checkpoint", str(tmp_path / "missing"))
     assert r.returncode != 0 and "missing" in r.stderr and "Traceback" not in r.stderr
-    assert "does not exist" in error_of(train, "--dataset", str(tmp_path / "nope.hdf5"))
+    assert "does not exist" in train_error("--dataset", str(tmp_path / "nope.hdf5"))
     bad = tmp_path / "bad.hdf5"
     bad.write_bytes(b"not an hdf5 file at all")
-    msg = error_of(train, "--dataset", str(bad), "--run-dir", str(tmp_path))
+    msg = train_error("--dataset", str(bad), "--run-dir", str(tmp_path))
     assert "not a readable HDF5 file" in msg
     assert not list(tmp_path.glob("hopper__*"))  # no run directory was started
     hopper_data = data.local_id("hopper", "medium")
-    msg = error_of(train, "--env", "walker2d", "--preset", "tiny", "--data-dir", str(tiny_data),
+    msg = train_error("--env", "walker2d", "--preset", "tiny", "--data-dir", str(tiny_data),
                    "--dataset", hopper_data, "--run-dir", str(tmp_path))  # fmt: skip
     assert "size 11" in msg and "walker2d" in msg
-    assert "unknown preset 'huge'" in error_of(train, "--preset", "huge")
+    assert "unknown preset 'huge'" in train_error("--preset", "huge")
     # sizes with one source are not flags of their own
-    assert "comes from --context-len" in error_of(train, "--rqvae.context-len", "3")
-    assert "comes from --rqvae.depth" in error_of(train, "--prior.depth=2")
+    assert "comes from --context-len" in train_error("--rqvae.context-len", "3")
+    assert "comes from --rqvae.depth" in train_error("--prior.depth=2")
     for parse in (train.parse, evaluate.cli):
         with pytest.raises(SystemExit):
             parse(["--help"])
