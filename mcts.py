@@ -259,6 +259,24 @@ def prior_penalty(logit: torch.Tensor) -> torch.Tensor:
     return logit - logit.amax(1, keepdim=True)
 
 
+def live_rows(ok: torch.Tensor, device) -> torch.Tensor | None:
+    """Indices of the True entries of a host mask ``(P,)`` on ``device``; None when all are."""
+    return None if bool(ok.all()) else ok.nonzero().squeeze(1).to(device)
+
+
+def rows_of(x, rows):
+    """``x[rows]`` (x None or rows None: x)."""
+    return x if x is None or rows is None else x.index_select(0, rows)
+
+
+def all_rows(x: torch.Tensor, rows, P: int) -> torch.Tensor:
+    """The rows of x ``(P', ...)`` put back at ``rows`` of a ``(P, ...)`` zero tensor (rows
+    None: x is all P)."""
+    if rows is None:
+        return x
+    return x.new_zeros(P, *x.shape[1:]).index_copy_(0, rows, x)
+
+
 def shuffle_within(x: torch.Tensor, ok: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
     """Permute the entries of each row of x ``(P, S)`` among that row's ``ok`` positions, by
     the random ``keys`` ``(P, S)``; entries at other positions stay. (``value=blind``.)"""
@@ -296,20 +314,27 @@ def expand_level(
     P, S, No = R * W, n_coarse * n_complete, cfg.n_outcomes
     dev = obs.device
     seen = None if seen is None else seen.reshape(P, c, -1)
+    # the model runs on the live nodes only: a slot its parent did not keep has no children
+    # (the uniforms are drawn for every slot, so the live ones' streams do not change)
+    live = live_rows(parent_ok.reshape(P), dev)
+    obs_, ctx_, pad_ = obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c)
     if node is None:  # (the root level's is the caller's: plan decodes its action from it)
-        node = model.node(obs.reshape(P, -1), ctx.reshape(P, c, D), pad.reshape(P, c), seen)
+        node = model.node(*(rows_of(x, live) for x in (obs_, ctx_, pad_, seen)))
     xi, rho = cfg.sample_temperature, cfg.sample_top
     # 1. S candidate stacks per node (Alg. step 1: M x J at the root, B below)
-    u = uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev)
-    stacks, logit = model.sample(node, n_coarse, n_complete, u, xi, rho)  # (P, S, D), (P, S)
+    u = rows_of(uniforms(generators, (W, S, D)).reshape(P, S, D).to(dev), live)
+    stacks, logit = model.sample(node, n_coarse, n_complete, u, xi, rho)  # (P', S, D), (P', S)
     if greedy_first:
         # NOTE(deviation): root_greedy is not in the paper (off by default)
-        g, g_logit = model.sample(node, 1, 1, torch.zeros(P, 1, D, device=dev), 0.0, 1)
+        g, g_logit = model.sample(node, 1, 1, torch.zeros(len(u), 1, D, device=dev), 0.0, 1)
         stacks, logit = torch.cat([g, stacks[:, 1:]], 1), torch.cat([g_logit, logit[:, 1:]], 1)
-    ok = first_occurrence(stacks) & parent_ok.reshape(P, 1).to(dev)  # duplicates merged
     # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
-    u = uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev)
+    u = rows_of(uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev), live)
     score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
+    stacks, logit, score, GL, obs_next = (
+        all_rows(x, live, P) for x in (stacks, logit, score, GL, obs_next)
+    )  # (P, ...): zeros at the dead nodes, whose slots are all invalid
+    ok = first_occurrence(stacks) & parent_ok.reshape(P, 1).to(dev)  # duplicates merged
     own_GL = GL  # a child's context holds its own stack's G^(L), whatever value=blind does
     if cfg.prior_weight:
         # NOTE(deviation): not in the paper (off by default): a KL-style penalty on stacks the

@@ -299,7 +299,15 @@ class Prior(nn.Module):
         return self.seen_emb(torch.where(known, torch.cat(x, -1), 0.0)) * known
 
     def trunk_states(
-        self, codes, pad, obs, past=None, start: int = 0, first: bool = True, seen=None
+        self,
+        codes,
+        pad,
+        obs,
+        past=None,
+        start: int = 0,
+        first: bool = True,
+        seen=None,
+        rows: int | None = None,
     ):
         """h for the positions after ``codes``. codes ``(B, T', D)`` (the stacks of positions
         ``start .. start+T'-1``), pad ``(B, T')``, observation in env units ``(B, obs_dim)``,
@@ -310,7 +318,9 @@ class Prior(nn.Module):
         Position t reads the stack of t-1, so with ``first`` (a call from position 0) the
         start vector is prepended and h has ``T'+1`` rows: ``h[:, t]`` predicts the stack at
         t. With a cache ``past`` of earlier positions, h has ``T'`` rows predicting positions
-        ``start+1 ..``. -> h ``(B, T'(+1), w)``, cache.
+        ``start+1 ..``. -> h ``(B, T'(+1), w)``, cache. ``rows``: h of the last ``rows``
+        positions suffices (the caller reads no other; the cache keeps every position): the
+        trunk computes only those in its last block. A trunk may ignore it and return all.
         """
         B = codes.shape[0]
         e = self.code_emb(codes).sum(-2)  # (B, T', w)
@@ -331,7 +341,7 @@ class Prior(nn.Module):
         # decision node's observation, so every position of a sequence gets that one
         # observation, in training (the current token's) and in the tree (DESIGN.md).
         x = e + self.pos[p0 : p0 + e.shape[1]] + self.obs_emb(obs_n).unsqueeze(1)
-        return self.trunk(x, past)
+        return self.trunk(x, past, rows)
 
     def head_parts(self):
         """The depth head's first layer on ``[h, depth embedding, partial sum]``, split into
@@ -402,7 +412,7 @@ class Prior(nn.Module):
         ``(N, c)``, seen ``(N, c, S)`` the context's [G^(L), o, r_1..r_L, o_2..o_L] (for
         a prior that reads it) -> h ``(N, w)`` predicting the current stack (position c),
         and the cache."""
-        h, cache = self.trunk_states(ctx, pad, obs, seen=seen)
+        h, cache = self.trunk_states(ctx, pad, obs, seen=seen, rows=1)
         return h[:, -1], cache
 
     def next_state(self, cache, cur, obs):
@@ -576,8 +586,10 @@ class LatentModel:
         decoder's reconstruction of them from the codes, its G^(L) spread evenly over the L
         steps, its observations joined by straight lines; read only by a prior that reads
         them)."""
-        x, dcache = self.rq.decode(ctx, pad, obs)
-        if seen is None and self.prior.cfg.reads_seen:
+        derive = seen is None and self.prior.cfg.reads_seen  # seen from the decoded context
+        # the decoder's cache is all the queries read of the context, unless seen is derived
+        x, dcache = self.rq.decode(ctx, pad, obs, rows=None if derive else 0)
+        if derive:
             lay, gamma = self.rq.cfg.layout, self.gamma
             o = x[..., lay.obs]
             nxt = torch.cat([o[:, 1:], obs.unsqueeze(1)], 1)  # each token's next observation
@@ -638,6 +650,9 @@ class LatentModel:
         if source not in ("code", "context"):
             raise ValueError(f"current_return: source {source!r} is not 'code' or 'context'")
         f, cache = self._decode(node, stacks.unsqueeze(2))
+        # the candidates' macro-actions, decoded with their G^(L): the one plan executes is
+        # among the root's (macro_action reads it here instead of decoding it again)
+        node["decoded"] = (stacks, f["actions"][:, :, 0].clamp(-1.0, 1.0))
         if source == "code":
             return f["GL"][:, :, 0], cache
         if not hasattr(self.prior, "value_head"):
@@ -675,6 +690,11 @@ class LatentModel:
         act_dim)`` of ``(P, S, d)``), clipped to [-1, 1]."""
         if stack.dim() == 3:
             return self.decode_current(node, stack)["actions"]
+        stacks, actions = node.get("decoded", (None, None))
+        if stacks is not None and stacks.shape[::2] == stack.shape:
+            hit = (stacks == stack[:, None]).all(-1)  # (P, S): decoded by current_return
+            if bool(hit.any(1).all()):
+                return actions[torch.arange(len(stack)), hit.int().argmax(1)]
         return self.decode_current(node, stack[:, None])["actions"][:, 0]
 
 

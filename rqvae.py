@@ -278,10 +278,21 @@ class Block(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, past=None):
+    def forward(self, x, past=None, rows: int | None = None):
+        """``rows``: the output of the last ``rows`` positions only (0: none; the cache still
+        holds every position's keys / values): what a planner's pass reads of its last block."""
         B, T, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).split(C, -1)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
+        present = [*(past or []), (k, v)]
+        if rows is not None and rows < T:
+            if rows == 0:
+                return x[:, :0], present
+            # the last rows' queries against every key: prefix_attention with the earlier
+            # positions of this call as one more cached segment
+            x, q = x[:, T - rows :], q[:, :, T - rows :]
+            past = [*(past or []), (k[:, :, : T - rows], v[:, :, : T - rows])]
+            k, v, T = k[:, :, T - rows :], v[:, :, T - rows :], rows
         if past is None:
             y = attention(q, k, v, None, self.dropout if self.training else 0.0)
         else:
@@ -289,7 +300,7 @@ class Block(nn.Module):
         drop = self.drop if self.training and self.dropout else (lambda t: t)  # eval: no op
         x = x + drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
         x = x + drop(self.mlp(self.ln2(x)))
-        return x, [*(past or []), (k, v)]
+        return x, present
 
 
 def prefix_attention(q, k, v, prefix) -> torch.Tensor:
@@ -332,10 +343,11 @@ class CausalTransformer(nn.Module):
         self.blocks = nn.ModuleList(Block(width, n_head, dropout) for _ in range(n_layer))
         self.ln_f = nn.LayerNorm(width)
 
-    def forward(self, x, past=None):
-        present = []
+    def forward(self, x, past=None, rows: int | None = None):
+        """``rows``: the output at the last ``rows`` positions only (``Block``); None = all."""
+        present, last = [], len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x, kv = block(x, None if past is None else past[i])
+            x, kv = block(x, None if past is None else past[i], rows if i == last else None)
             present.append(kv)
         return self.ln_f(x), present
 
@@ -378,14 +390,15 @@ class RQVAE(nn.Module):
         h = torch.where(pad.unsqueeze(-1), self.pad, h) + self.enc_pos[: h.shape[1]]
         return self.enc_out(self.encoder(h)[0])
 
-    def decode_z(self, z_hat, pad, obs, past=None, start: int = 0):
+    def decode_z(self, z_hat, pad, obs, past=None, start: int = 0, rows: int | None = None):
         """Quantized ``(B, T', d)`` at chunk positions ``start .. start+T'-1``, pad ``(B, T')``,
         normalized current observation ``(B, obs_dim)``, and the cache ``past`` of positions
-        ``0 .. start-1`` -> reconstructed normalized tokens ``(B, T', F)``, cache."""
+        ``0 .. start-1`` -> reconstructed normalized tokens ``(B, T', F)`` (with ``rows``:
+        of the last ``rows`` positions only, ``(B, rows, F)``), cache."""
         h = self.dec_in(z_hat)
         h = torch.where(pad.unsqueeze(-1), self.pad, h)
         h = h + self.dec_pos[start : start + h.shape[1]] + self.obs_adapter(obs).unsqueeze(1)
-        h, present = self.decoder(h, past)
+        h, present = self.decoder(h, past, rows)
         return self.dec_out(h), present
 
     def current_obs(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -478,14 +491,15 @@ class RQVAE(nn.Module):
         return self.codebook[codes].sum(-2)
 
     @torch.no_grad()
-    def decode(self, codes, pad, obs, past=None, start: int = 0):
+    def decode(self, codes, pad, obs, past=None, start: int = 0, rows: int | None = None):
         """Code stacks ``(N, T', D)`` at positions ``start ..``, pad ``(N, T')``, current
         observation in env units ``(N, obs_dim)``, optional cache of the positions before (of
         N rows, or of fewer rows that consecutive groups of the N share: ``prefix_attention``)
-        -> tokens in env units ``(N, T', F)``, cache (see ``decode_z``)."""
+        -> tokens in env units ``(N, T', F)`` (``rows``: the last ``rows`` only; 0 = the cache
+        alone), cache (see ``decode_z``)."""
         o = self.cfg.layout.obs
         obs_n = (obs - self.norm_mean[o]) / self.norm_std[o]
-        x, present = self.decode_z(self.embed(codes), pad, obs_n, past, start)
+        x, present = self.decode_z(self.embed(codes), pad, obs_n, past, start, rows)
         return x * self.norm_std + self.norm_mean, present
 
     def fields(self, x: torch.Tensor) -> dict:

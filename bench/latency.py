@@ -2,6 +2,7 @@
 
     python bench/latency.py [--repeats 5] [--out bench/results] [--profile]
     python bench/latency.py --cell-only --repeats 30 --threads 1 [--width 16] [--compile [--bf16]]
+    python bench/latency.py --cell-only --repeats 60 --threads 1 --checkpoint runs/<run>
 
 Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper's search
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
@@ -13,6 +14,9 @@ time in each ``PlannerModel`` call (``breakdown_ms``). Writes latency.json and l
 decisions in order, their median and minimum, ``latency[_w<width>]_cell.json``; with
 ``--compile`` the planner's model calls run as ``torch.compile`` graphs, ``_compiled`` /
 ``_compiled_bf16`` in the name, and the decisions are checked against the eager planner's).
+``--checkpoint``: that cell for a trained run instead, its own planner settings, each
+decision at another node of its validation episodes (``latency_<run>_cell.json``): a trained
+prior repeats stacks, so its trees have fewer live nodes than a random model's.
 """
 
 import collections
@@ -28,6 +32,8 @@ import torch.utils._pytree as pytree
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import config  # noqa: E402
+import data  # noqa: E402
 import mcts  # noqa: E402
 import prior  # noqa: E402
 import rqvae  # noqa: E402
@@ -56,6 +62,26 @@ def roots(R: int, c: int):
     return obs, ctx, pad, [torch.Generator().manual_seed(i) for i in range(R)]
 
 
+def run_roots(run: config.Run, n: int) -> list[tuple]:
+    """n decision nodes (R = 1 each: obs, ctx, pad, generator, seen) of a trained run: the
+    current observations and context codes of chunks of its validation episodes."""
+    cfg, model = run.cfg, run.model
+    _, val = data.split_episodes(config.load_episodes(cfg), cfg.val_frac, cfg.seed)
+    sampler = data.ChunkSampler(val, cfg.macro_len, cfg.context_len, cfg.gamma, run.norm,
+                                cfg.absorbing)  # fmt: skip
+    ch = sampler.chunk_of(sampler.sample_index(n, np.random.default_rng(0)))
+    c, lay = cfg.context_len, cfg.rqvae.layout
+    with torch.no_grad():
+        codes = model.rq.encode(ch.tokens[:, :c], ch.pad[:, :c])
+    tokens = run.norm.unnormalize(ch.tokens)
+    seen = None
+    if model.prior.cfg.reads_seen:
+        seen = data.seen_features(lay, tokens[:, :c], ch.rewards[:, :c], ch.step_obs[:, :c])
+    return [(tokens[i : i + 1, c, lay.obs], codes[i : i + 1], ch.pad[i : i + 1, :c],
+             [torch.Generator().manual_seed(i)], None if seen is None else seen[i : i + 1])
+            for i in range(n)]  # fmt: skip
+
+
 def time_decision(model, cfg, R, c, repeats):
     """-> (seconds per ``mcts.plan`` call, of which building the tree, and searching it)."""
     obs, ctx, pad, gens = roots(R, c)
@@ -73,32 +99,39 @@ def time_decision(model, cfg, R, c, repeats):
     return total / repeats, build / repeats, search / repeats
 
 
-def single_decisions(models_, cfg, c, repeats) -> list[list[float]]:
+def single_decisions(models_, cfg, c, repeats, nodes=None) -> list[list[float]]:
     """Seconds of each of ``repeats`` single decisions (R = 1) per planner model, after two
     warm-ups, in order; several models take turns decision by decision (who goes first
     alternates), so that a shared machine's phases of speed, which the series shows and a
-    mean hides, fall on all of them alike and their per-decision differences are paired."""
-    obs, ctx, pad, gens = roots(1, c)
+    mean hides, fall on all of them alike and their per-decision differences are paired.
+    ``nodes``: the roots to decide at, one after the other (``run_roots``); None: one random."""
+    nodes = nodes or [(*roots(1, c), None)]
     for model in models_:
         for _ in range(2):
-            mcts.plan(model, obs, ctx, pad, cfg, gens)
+            obs, ctx, pad, gens, seen = nodes[0]
+            mcts.plan(model, obs, ctx, pad, cfg, gens, seen)
     times = [[] for _ in models_]
     for i in range(repeats):
+        obs, ctx, pad, gens, seen = nodes[i % len(nodes)]
         for j in range(len(models_))[:: 1 if i % 2 == 0 else -1]:
             t = time.perf_counter()
-            mcts.plan(models_[j], obs, ctx, pad, cfg, gens)
+            mcts.plan(models_[j], obs, ctx, pad, cfg, gens, seen)
             times[j].append(time.perf_counter() - t)
     return times
 
 
-def same_decisions(eager, other, cfg, c, n: int) -> float:
-    """Share of n decisions (R = 1, each root its own random context and stream) in which two
-    planners of the same models choose the same root stack."""
+def same_decisions(eager, other, cfg, c, n: int, nodes=None) -> float:
+    """Share of n decisions (R = 1, each root its own random context and stream, or the
+    ``nodes`` of ``run_roots``) in which two planners of the same models choose the same
+    root stack."""
     same = 0
     for i in range(n):
         torch.manual_seed(1000 + i)
         obs, ctx, pad, _ = roots(1, c)
-        a, b = (mcts.plan(m, obs, ctx, pad, cfg, [torch.Generator().manual_seed(i)]).stack
+        seen = None
+        if nodes:
+            obs, ctx, pad, _, seen = nodes[i % len(nodes)]
+        a, b = (mcts.plan(m, obs, ctx, pad, cfg, [torch.Generator().manual_seed(i)], seen).stack
                 for m in (eager, other))  # fmt: skip
         same += bool(torch.equal(a, b))
     return same / n
@@ -164,16 +197,18 @@ class Compiled:
         return query
 
 
-def breakdown(model, cfg, c, repeats) -> dict:
-    """ms per decision in each ``PlannerModel`` call (all levels), the rest in ``other``."""
+def breakdown(model, cfg, c, repeats, nodes=None) -> dict:
+    """ms per decision in each ``PlannerModel`` call (all levels), the rest in ``other``
+    (``nodes``: as ``single_decisions``)."""
     timed = Timed(model)
-    obs, ctx, pad, gens = roots(1, c)
-    decide = lambda: mcts.plan(timed, obs, ctx, pad, cfg, gens)
-    decide()  # warm-up
+    nodes = nodes or [(*roots(1, c), None)]
+    decide = lambda i: mcts.plan(timed, *nodes[i % len(nodes)][:3], cfg,
+                                 *nodes[i % len(nodes)][3:])  # fmt: skip
+    decide(0)  # warm-up
     timed.seconds.clear()
     t = time.perf_counter()
-    for _ in range(repeats):
-        decide()
+    for i in range(repeats):
+        decide(i)
     out = {k: v / repeats * 1000 for k, v in sorted(timed.seconds.items())}
     out["other"] = (time.perf_counter() - t) / repeats * 1000 - sum(out.values())
     return out
@@ -223,6 +258,9 @@ class LatencyConfig:
     planner and timed in turns with it."""
     bf16: bool = False
     """With ``--compile``: bfloat16 autocast inside the graphs."""
+    checkpoint: str = ""
+    """With ``--cell-only``: a trained run (``train.py``'s folder) instead of random models,
+    with its own planner settings, deciding at ``--repeats`` nodes of its validation data."""
 
 
 def main(args: LatencyConfig):
@@ -230,12 +268,15 @@ def main(args: LatencyConfig):
         raise SystemExit("--compile times the C = 6, M = 16, H = 3 cell only: add --cell-only")
     if args.bf16 and not args.compile:
         raise SystemExit("--bf16 autocasts inside the compiled graphs: add --compile")
+    if args.checkpoint and not args.cell_only:
+        raise SystemExit("--checkpoint times the C = 6, M = 16, H = 3 cell only: add --cell-only")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
     name = "latency" + (f"_w{args.width}" if args.width else "")
+    name += f"_{Path(args.checkpoint).name}" if args.checkpoint else ""
     if args.compile:
         name += "_compiled" + ("_bf16" if args.bf16 else "")
     if args.cell_only:
@@ -288,22 +329,29 @@ def main(args: LatencyConfig):
 
 def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
     """``--cell-only``: the C = 6, M = 16, H = 3 cell's median decision and its breakdown."""
-    model, cfg = models(6, args.width), mcts.PlannerConfig(**base.__dict__)
+    model, cfg, nodes = models(6, args.width), mcts.PlannerConfig(**base.__dict__), None
+    if args.checkpoint:
+        run = config.load_run(args.checkpoint)
+        model, cfg = run.model, run.cfg.planner
+        nodes = run_roots(run, args.repeats)
+        c, M, H = run.cfg.context_len, cfg.n_coarse, cfg.tree_depth
+        print(f"{args.checkpoint}: C = {c}, M = {M}, H = {H}, {args.repeats} validation nodes")
     width, agree, t0 = model.rq.cfg.width, None, time.perf_counter()
     if args.compile:
         model, eager = Compiled(model, args.bf16), model
-        agree = same_decisions(eager, model, cfg, 6, 20)  # compiles every level's graphs
+        agree = same_decisions(eager, model, cfg, 6, 20, nodes)  # compiles every level's graphs
         print(f"compiled in {time.perf_counter() - t0:.0f} s; the same chosen stack as the "
               f"eager planner in {100 * agree:.0f} % of 20 decisions")  # fmt: skip
-        times = single_decisions([model, eager], cfg, 6, args.repeats)
+        times = single_decisions([model, eager], cfg, 6, args.repeats, nodes)
         ms, eager_ms = (np.array(t) * 1000 for t in times)
     else:
-        ms = np.array(single_decisions([model], cfg, 6, args.repeats)[0]) * 1000
-    parts = breakdown(model, cfg, 6, args.repeats)
+        ms = np.array(single_decisions([model], cfg, 6, args.repeats, nodes)[0]) * 1000
+    parts = breakdown(model, cfg, 6, args.repeats, nodes)
     result = {"median_ms": float(np.median(ms)), "min_ms": float(ms.min()),
               "times_ms": ms.tolist(), "repeats": args.repeats, "breakdown_ms": parts,
               "threads": torch.get_num_threads(), "width": width, "compile": args.compile,
-              "bf16": args.bf16, "same_decisions_as_eager": agree}  # fmt: skip
+              "bf16": args.bf16, "same_decisions_as_eager": agree,
+              "checkpoint": args.checkpoint}  # fmt: skip
     print(f"C=6, M=16, H=3, R=1, width {result['width']}: median {result['median_ms']:.1f} ms "
           f"(min {ms.min():.1f}) per decision over {args.repeats}; by call: "
           + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip

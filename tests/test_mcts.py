@@ -153,6 +153,28 @@ def test_duplicates_merged_before_keeping():
     np.testing.assert_allclose(tree.prior[:, tree.valid[0]].sum(1), 1.0)
 
 
+def test_the_model_runs_on_the_live_nodes_only(monkeypatch):
+    """A slot its parent did not keep (here: 3 distinct stacks of 16 keep 2 of 8 root slots)
+    is not passed to the model, and the tree is the one the model would give on every slot."""
+    obs, ctx, pad = roots(2)
+    full = Fake(np.random.default_rng(0).normal(size=5), K=5, next_scale=0.3)
+    with monkeypatch.context() as m:
+        m.setattr(mcts, "live_rows", lambda ok, device: None)  # every slot runs
+        ref = mcts.plan(full, obs, ctx, pad, cfg(), gens([0, 1]))
+    live = Fake(np.random.default_rng(0).normal(size=5), K=5, next_scale=0.3)
+    out = mcts.plan(live, obs, ctx, pad, cfg(), gens([0, 1]))
+    n_live = [len(n[0]) for n in live.nodes]
+    assert [len(n[0]) for n in full.nodes] == [2, 16, 32] and n_live[0] == 2
+    assert n_live[1] == ref.tree.valid[:, ref.tree.level == 1].sum() < 16
+    assert n_live[2] == ref.tree.valid[:, ref.tree.level == 2].sum() < 32
+    for name in ("valid", "N"):
+        np.testing.assert_array_equal(getattr(out.tree, name), getattr(ref.tree, name))
+    ok = ref.tree.valid
+    for name in ("stack", "score", "Q", "prior"):
+        np.testing.assert_allclose(getattr(out.tree, name)[ok], getattr(ref.tree, name)[ok])
+    assert torch.equal(out.stack, ref.stack)
+
+
 def test_keep_count_rounding():
     assert mcts.keep_count(16, 0.5) == 8
     assert mcts.keep_count(4, 0.1) == 1

@@ -309,6 +309,15 @@ def test_latent_model_cached_queries_match_full_passes(reads):
                 torch.testing.assert_close(
                     acts, f["actions"][:, 3].clamp(-1, 1), atol=1e-5, rtol=1e-5
                 )
+    # a candidate's macro-action is read from its current_return decode; any other stack (here
+    # in row 0 only) is decoded afresh, and the answer is the same either way
+    fresh = {k: v for k, v in node.items() if k != "decoded"}
+    other = stacks[:, 1].clone()
+    other[0] = next(x for x in torch.cartesian_prod(torch.arange(8), torch.arange(8))
+                    if not (stacks[0] == x).all(-1).any())  # fmt: skip
+    for q in (stacks[:, 1], other):
+        torch.testing.assert_close(model.macro_action(node, q), model.macro_action(fresh, q),
+                                   atol=1e-5, rtol=1e-5)  # fmt: skip
     u = torch.rand(P, S, n, 2, generator=torch.Generator().manual_seed(0))
     out = model.sample_outcomes(node, stacks, n, u, 1.0, 1.0)
     _, cache = pr.context_state(obs, ctx, pad, seen)

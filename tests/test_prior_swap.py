@@ -27,7 +27,9 @@ class MLPPrior(prior.Prior):
         w, c = cfg.width, cfg.context_len
         self.mlp = nn.Sequential(nn.Linear((c + 1) * w, 2 * w), nn.GELU(), nn.Linear(2 * w, w))
 
-    def trunk_states(self, codes, pad, obs, past=None, start=0, first=True, seen=None):
+    def trunk_states(
+        self, codes, pad, obs, past=None, start=0, first=True, seen=None, rows=None
+    ):  # rows: a hint (the last rows suffice), ignored here
         B, c = codes.shape[0], self.cfg.context_len
         e = torch.where(pad.unsqueeze(-1), self.pad, self.code_emb(codes).sum(-2))
         if first:

@@ -157,6 +157,16 @@ def test_planner_api_and_checkpoint_round_trip(sampler):
     _, cache = model.decode(codes[:, :3], ch.pad[:, :3], obs_env)  # the context, once
     tail, _ = model.decode(codes[:, 3:], ch.pad[:, 3:], obs_env, cache, start=3)
     torch.testing.assert_close(tail, x[:, 3:], atol=1e-5, rtol=1e-5)  # cached == full
+    # rows: only the last positions' outputs (the planner's node passes), the same cache
+    last, cache2 = model.decode(codes[:, :3], ch.pad[:, :3], obs_env, rows=1)
+    torch.testing.assert_close(last, x[:, 2:3], atol=1e-5, rtol=1e-5)
+    none, cache0 = model.decode(codes[:, :3], ch.pad[:, :3], obs_env, rows=0)
+    assert none.shape == (6, 0, x.shape[-1])
+    for kv, kv2, kv0 in zip(cache, cache2, cache0):
+        for a, b, z in zip(kv[0], kv2[0], kv0[0]):
+            assert torch.equal(a, b) and torch.equal(a, z)
+    tail0, _ = model.decode(codes[:, 3:], ch.pad[:, 3:], obs_env, cache0, start=3)
+    torch.testing.assert_close(tail0, tail)
     assert model.embed(codes).shape == (6, 5, cfg.code_dim)
 
     ckpt = model.checkpoint()
