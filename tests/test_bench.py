@@ -333,6 +333,48 @@ def test_latency_compiled_planner_decides_as_the_eager_one():
         lat.main(lat.LatencyConfig(cell_only=True, bf16=True))
 
 
+def test_latency_cell_of_a_trained_run_decides_at_its_validation_nodes(tiny_run, tmp_path):
+    """``bench/latency.py --cell-only --checkpoint RUN``: the run's own models and planner,
+    one decision per validation node, saved under the run's name."""
+    lat = bench("latency")
+    run = config.load_run(tiny_run)
+    nodes = lat.run_roots(run, 3)
+    c, obs_dim = run.cfg.context_len, run.cfg.rqvae.obs_dim
+    assert len(nodes) == 3 and len({float(n[0].sum()) for n in nodes}) == 3  # other nodes
+    for obs, ctx, pad, gens, seen in nodes:
+        assert obs.shape == (1, obs_dim) and ctx.shape == (1, c, run.cfg.rqvae.depth)
+        assert pad.shape == (1, c) and len(gens) == 1 and seen is None
+    res = lat.main(lat.LatencyConfig(repeats=3, out=str(tmp_path), cell_only=True,
+                                     checkpoint=str(tiny_run)))  # fmt: skip
+    saved = json.loads((tmp_path / f"latency_{tiny_run.name}_cell.json").read_text())
+    assert saved["checkpoint"] == str(tiny_run) and len(saved["times_ms"]) == 3
+    assert saved["median_ms"] == res["median_ms"] > 0
+    with pytest.raises(SystemExit, match="--cell-only"):
+        lat.main(lat.LatencyConfig(checkpoint=str(tiny_run)))
+
+
+def test_latency_ab_pairs_a_git_revision_with_the_working_tree(tmp_path):
+    """``bench/latency_ab.py --base HEAD``: the committed planner and the working tree's, each
+    from its own modules, decide in turns; the caller's modules are left as they were."""
+    import subprocess
+
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"],
+                      capture_output=True).returncode:  # fmt: skip
+        pytest.skip("not a git checkout")
+    ab = bench("latency_ab")
+    res = ab.main(ab.ABConfig(base="HEAD", repeats=4, out=str(tmp_path)))
+    saved = json.loads((tmp_path / "latency_ab.json").read_text())
+    assert saved["repeats"] == 4 and len(saved["base_ms"]) == len(saved["new_ms"]) == 4
+    assert saved["base_median_ms"] > 0 and saved["new_median_ms"] > 0
+    planner = ["mcts.py", "prior.py", "rqvae.py", "data.py"]
+    edited = subprocess.run(["git", "-C", str(ROOT), "diff", "--quiet", "HEAD", "--", *planner])
+    if not edited.returncode:  # HEAD's planner is this tree's: the same stacks
+        assert res["same_decisions"] == 1.0
+    assert sys.modules["mcts"] is mcts and sys.modules["prior"] is prior
+    with pytest.raises(SystemExit, match="no-such-rev"):
+        ab.main(ab.ABConfig(base="no-such-rev", repeats=1, out=str(tmp_path)))
+
+
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     """``bench/paired.py``: the per-episode differences of two columns on the same episodes,
     per set and pooled; columns on other episodes, or a set not evaluated, are refused."""

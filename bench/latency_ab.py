@@ -1,0 +1,134 @@
+"""Decision latency of two versions of the planner, paired decision by decision.
+
+    python bench/latency_ab.py --base 66d8220 [--repeats 120] [--threads 1]
+    python bench/latency_ab.py --base 66d8220 --checkpoint runs/<run> --repeats 120
+
+On a shared VM the speed of one core drifts by 1.5x within minutes (other guests' load:
+``steal`` in ``/proc/stat``), so two versions timed one after the other differ by whichever
+phase each ran in. This script loads the planner of git revision ``--base`` (exported with
+``git archive`` into a temporary folder) and of the working tree side by side in one process,
+each with its own copy of the modules, and times them in turns, decision by decision, who
+goes first alternating (as ``latency.single_decisions``): a phase falls on both alike and the
+per-decision difference is paired. At the C = 6, M = 16, H = 3 cell (``latency.py``'s random
+models, the same weights in both), or with ``--checkpoint`` a trained run at nodes of its
+validation episodes (``latency.run_roots``, built by the working tree's code) with its own
+planner settings. Prints and writes (``latency_ab[_<run>].json``) both medians, the paired
+difference +- its standard error and how often both chose the same stack.
+"""
+
+import importlib
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = ("latency", "mcts", "prior", "rqvae", "data", "config", "envs", "collect", "synthetic")
+
+
+@dataclass
+class ABConfig:
+    base: str
+    """The git revision to compare the working tree against (e.g. HEAD~1)."""
+    checkpoint: str = ""
+    """A trained run to time instead of random models (its validation data must be at hand)."""
+    repeats: int = 120
+    """Paired decisions (one of each version per decision)."""
+    threads: int = 1
+    out: str = "bench/results"
+
+
+def load(repo: Path, checkpoint: str):
+    """The planner of the code in ``repo``: its own freshly imported modules (the previous
+    version's stay alive through the objects built from them) -> (mcts, model, planner cfg,
+    latency module)."""
+    for name in MODULES:
+        sys.modules.pop(name, None)
+    sys.path[:0] = [str(repo), str(repo / "bench")]
+    try:
+        lat, mcts, config = (importlib.import_module(m) for m in ("latency", "mcts", "config"))
+        if checkpoint:
+            run = config.load_run(checkpoint)
+            model, cfg = run.model, run.cfg.planner
+        else:
+            model, cfg = lat.models(6), mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
+    finally:
+        del sys.path[:2]
+    return mcts, model, cfg, lat
+
+
+def exported(rev: str, into: Path) -> Path:
+    """The files of git revision ``rev`` of this repository, unpacked into ``into``."""
+    try:
+        tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True,
+                             capture_output=True).stdout  # fmt: skip
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"git archive {rev}: {e.stderr.decode().strip()}") from None
+    subprocess.run(["tar", "-x", "-C", str(into)], input=tar, check=True)
+    return into
+
+
+def main(args: ABConfig):
+    torch.set_num_threads(args.threads)
+    before = {name: sys.modules[name] for name in MODULES if name in sys.modules}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            base = load(exported(args.base, Path(tmp)), args.checkpoint)
+        new = load(ROOT, args.checkpoint)
+    finally:  # the caller's modules back (a test's, say): only the two planners hold these
+        for name in MODULES:
+            sys.modules.pop(name, None)
+        sys.modules.update(before)
+    if args.checkpoint:
+        nodes = new[3].run_roots(new[3].config.load_run(args.checkpoint), args.repeats)
+    else:
+        nodes = [(*new[3].roots(1, 6), None)]
+    versions = (base, new)
+
+    def decide(v, i):
+        mcts, model, cfg, _ = v
+        obs, ctx, pad, _, seen = nodes[i % len(nodes)]
+        return mcts.plan(model, obs, ctx, pad, cfg, [torch.Generator().manual_seed(i)], seen)
+
+    for v in versions:  # warm-up (numba's compile, the allocator)
+        for i in range(2):
+            decide(v, i)
+    times, same = ([], []), 0
+    for i in range(args.repeats):
+        chosen = []
+        for j in (0, 1) if i % 2 == 0 else (1, 0):
+            t = time.perf_counter()
+            chosen.append(decide(versions[j], i).stack)
+            times[j].append(1000 * (time.perf_counter() - t))
+        same += bool(torch.equal(*chosen))
+    a, b = (np.array(t) for t in times)
+    d = b - a
+    res = {"base": args.base, "checkpoint": args.checkpoint, "repeats": args.repeats,
+           "threads": args.threads, "base_median_ms": float(np.median(a)),
+           "new_median_ms": float(np.median(b)), "base_min_ms": float(a.min()),
+           "new_min_ms": float(b.min()), "new_minus_base_ms": float(d.mean()),
+           "new_minus_base_se": float(d.std(ddof=1) / np.sqrt(len(d))),
+           "same_decisions": same / args.repeats, "base_ms": a.tolist(),
+           "new_ms": b.tolist()}  # fmt: skip
+    print(
+        f"{args.base}: median {res['base_median_ms']:.1f} ms (min {a.min():.1f}); working "
+        f"tree: median {res['new_median_ms']:.1f} ms (min {b.min():.1f}); working tree - "
+        f"{args.base}: {d.mean():+.2f} +- {res['new_minus_base_se']:.2f} ms per decision "
+        f"({args.repeats} paired); the same chosen stack in {same} of {args.repeats}"
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = "latency_ab" + (f"_{Path(args.checkpoint).name}" if args.checkpoint else "")
+    (out / f"{name}.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main(tyro.cli(ABConfig))
