@@ -82,14 +82,14 @@ def main(args: ABConfig):
         with tempfile.TemporaryDirectory() as tmp:
             base = load(exported(args.base, Path(tmp)), args.checkpoint)
         new = load(ROOT, args.checkpoint)
+        lat = new[3]  # the nodes, while its modules are the imported ones (type hints)
+        nodes = [(*lat.roots(1, 6), None)]
+        if args.checkpoint:
+            nodes = lat.run_roots(lat.config.load_run(args.checkpoint), args.repeats)
     finally:  # the caller's modules back (a test's, say): only the two planners hold these
         for name in MODULES:
             sys.modules.pop(name, None)
         sys.modules.update(before)
-    if args.checkpoint:
-        nodes = new[3].run_roots(new[3].config.load_run(args.checkpoint), args.repeats)
-    else:
-        nodes = [(*new[3].roots(1, 6), None)]
     versions = (base, new)
 
     def decide(v, i):
