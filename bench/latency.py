@@ -162,7 +162,8 @@ class Compiled:
     library calls) and drops the modules' Python overhead. The math is the model's; ``bf16``
     autocasts inside the graphs (pays only where the CPU has bf16 units). A benchmark, not
     the evaluation's planner: the first decision compiles for half a minute (bf16: minutes),
-    and every new batch size compiles again.
+    and every new batch size compiles again, so ``--compile`` times both planners on whole
+    trees (``mcts.live_rows`` off: the number of live nodes of a level would be a new size).
 
     Compiled graphs do not take ``torch.inference_mode`` tensors, in which the planner runs:
     each query clones its inference-tensor inputs into normal ones and runs under
@@ -337,7 +338,8 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
         c, M, H = run.cfg.context_len, cfg.n_coarse, cfg.tree_depth
         print(f"{args.checkpoint}: C = {c}, M = {M}, H = {H}, {args.repeats} validation nodes")
     width, agree, t0 = model.rq.cfg.width, None, time.perf_counter()
-    if args.compile:
+    if args.compile:  # fixed shapes: every slot runs (Compiled), in both planners alike
+        mcts.live_rows = lambda ok, device: None
         model, eager = Compiled(model, args.bf16), model
         agree = same_decisions(eager, model, cfg, 6, 20, nodes)  # compiles every level's graphs
         print(f"compiled in {time.perf_counter() - t0:.0f} s; the same chosen stack as the "
