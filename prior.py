@@ -569,8 +569,11 @@ class LatentModel:
     later query of that node's candidates and outcomes runs only the new positions against
     those cached keys/values. The decoder is causal, so a candidate's G^(L) and macro-action
     come from (context, candidate) alone and the next token's G and observation from
-    (context, candidate, outcome). Every query runs in ``torch.inference_mode`` (no autograd
-    bookkeeping at all, about a tenth of a decision): its tensors are for planning only.
+    (context, candidate, outcome). ``current_return`` leaves its candidates' decoded
+    macro-actions in the node's state, where ``macro_action`` reads the chosen stack's (the
+    planner's executed one is a root candidate: no second decode). Every query runs in
+    ``torch.inference_mode`` (no autograd bookkeeping at all, about a tenth of a decision):
+    its tensors are for planning only.
     Shapes: P nodes, S candidates, n outcomes.
     """
 
