@@ -99,23 +99,29 @@ def time_decision(model, cfg, R, c, repeats):
     return total / repeats, build / repeats, search / repeats
 
 
-def single_decisions(models_, cfg, c, repeats, nodes=None) -> list[list[float]]:
+def single_decisions(models_, cfg, c, repeats, nodes=None, own=None) -> list[list[float]]:
     """Seconds of each of ``repeats`` single decisions (R = 1) per planner model, after two
     warm-ups, in order; several models take turns decision by decision (who goes first
     alternates), so that a shared machine's phases of speed, which the series shows and a
     mean hides, fall on all of them alike and their per-decision differences are paired.
-    ``nodes``: the roots to decide at, one after the other (``run_roots``); None: one random."""
+    ``nodes``: the roots to decide at, one after the other (``run_roots``); None: one random.
+    ``own``: a (planner cfg, nodes) per model instead (trained runs, each at its own nodes)."""
     nodes = nodes or [(*roots(1, c), None)]
-    for model in models_:
+    own = own or [(cfg, nodes)] * len(models_)
+
+    def decide(j, i):
+        cfg_j, nodes_j = own[j]
+        obs, ctx, pad, gens, seen = nodes_j[i % len(nodes_j)]
+        mcts.plan(models_[j], obs, ctx, pad, cfg_j, gens, seen)
+
+    for j in range(len(models_)):
         for _ in range(2):
-            obs, ctx, pad, gens, seen = nodes[0]
-            mcts.plan(model, obs, ctx, pad, cfg, gens, seen)
+            decide(j, 0)
     times = [[] for _ in models_]
     for i in range(repeats):
-        obs, ctx, pad, gens, seen = nodes[i % len(nodes)]
         for j in range(len(models_))[:: 1 if i % 2 == 0 else -1]:
             t = time.perf_counter()
-            mcts.plan(models_[j], obs, ctx, pad, cfg, gens, seen)
+            decide(j, i)
             times[j].append(time.perf_counter() - t)
     return times
 
@@ -262,6 +268,9 @@ class LatencyConfig:
     checkpoint: str = ""
     """With ``--cell-only``: a trained run (``train.py``'s folder) instead of random models,
     with its own planner settings, deciding at ``--repeats`` nodes of its validation data."""
+    against: str = ""
+    """With ``--checkpoint``: another trained run (e.g. a narrower model) deciding in turns with
+    it, each at its own validation nodes: both medians and the paired difference."""
 
 
 def main(args: LatencyConfig):
@@ -271,6 +280,8 @@ def main(args: LatencyConfig):
         raise SystemExit("--bf16 autocasts inside the compiled graphs: add --compile")
     if args.checkpoint and not args.cell_only:
         raise SystemExit("--checkpoint times the C = 6, M = 16, H = 3 cell only: add --cell-only")
+    if args.against and (not args.checkpoint or args.compile):
+        raise SystemExit("--against times a second run beside --checkpoint's (not --compile)")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -278,6 +289,7 @@ def main(args: LatencyConfig):
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
     name = "latency" + (f"_w{args.width}" if args.width else "")
     name += f"_{Path(args.checkpoint).name}" if args.checkpoint else ""
+    name += f"_vs_{Path(args.against).name}" if args.against else ""
     if args.compile:
         name += "_compiled" + ("_bf16" if args.bf16 else "")
     if args.cell_only:
@@ -346,6 +358,11 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
               f"eager planner in {100 * agree:.0f} % of 20 decisions")  # fmt: skip
         times = single_decisions([model, eager], cfg, 6, args.repeats, nodes)
         ms, eager_ms = (np.array(t) * 1000 for t in times)
+    elif args.against:
+        other = config.load_run(args.against)
+        own = [(cfg, nodes), (other.cfg.planner, run_roots(other, args.repeats))]
+        times = single_decisions([model, other.model], cfg, 6, args.repeats, own=own)
+        ms, against_ms = (np.array(t) * 1000 for t in times)
     else:
         ms = np.array(single_decisions([model], cfg, 6, args.repeats, nodes)[0]) * 1000
     parts = breakdown(model, cfg, 6, args.repeats, nodes)
@@ -367,6 +384,15 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
             f"eager, in turns with it: median {np.median(eager_ms):.1f} ms; compiled - eager "
             f"{diff.mean():+.1f} +- {se:.1f} ms per decision"
         )
+    if args.against:  # the other run's decisions, taken in turns with these
+        diff = against_ms - ms
+        se = float(diff.std(ddof=1) / np.sqrt(len(diff)))
+        result.update(against=args.against, against_median_ms=float(np.median(against_ms)),
+                      against_times_ms=against_ms.tolist(), against_minus_ms=float(diff.mean()),
+                      against_minus_se=se)  # fmt: skip
+        print(f"{args.against}, in turns with it: median {np.median(against_ms):.1f} ms (min "
+              f"{against_ms.min():.1f}); it - {args.checkpoint}: {diff.mean():+.1f} +- {se:.1f} "
+              "ms per decision")  # fmt: skip
     path.write_text(json.dumps(result, indent=1))
     return result
 

@@ -351,6 +351,17 @@ def test_latency_cell_of_a_trained_run_decides_at_its_validation_nodes(tiny_run,
     assert saved["median_ms"] == res["median_ms"] > 0
     with pytest.raises(SystemExit, match="--cell-only"):
         lat.main(lat.LatencyConfig(checkpoint=str(tiny_run)))
+    # --against: another run in turns with it (here the same one), each at its own nodes
+    res = lat.main(lat.LatencyConfig(repeats=3, out=str(tmp_path), cell_only=True,
+                                     checkpoint=str(tiny_run), against=str(tiny_run)))  # fmt: skip
+    saved = json.loads((tmp_path / f"latency_{tiny_run.name}_vs_{tiny_run.name}_cell.json")
+                       .read_text())  # fmt: skip
+    assert len(saved["against_times_ms"]) == 3 and saved["against_median_ms"] > 0
+    assert saved["against_minus_ms"] == pytest.approx(
+        np.mean(np.array(saved["against_times_ms"]) - np.array(saved["times_ms"]))
+    )
+    with pytest.raises(SystemExit, match="--against"):
+        lat.main(lat.LatencyConfig(cell_only=True, against=str(tiny_run)))
 
 
 def test_latency_ab_pairs_a_git_revision_with_the_working_tree(tmp_path):
