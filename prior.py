@@ -655,7 +655,7 @@ class LatentModel:
         f, cache = self._decode(node, stacks.unsqueeze(2))
         # the candidates' macro-actions, decoded with their G^(L): the one plan executes is
         # among the root's (macro_action reads it here instead of decoding it again)
-        node["decoded"] = (stacks, f["actions"][:, :, 0].clamp(-1.0, 1.0))
+        node["decoded"] = (stacks, f["actions"])  # (P, S, 1, L, act_dim), unclipped
         if source == "code":
             return f["GL"][:, :, 0], cache
         if not hasattr(self.prior, "value_head"):
@@ -697,7 +697,7 @@ class LatentModel:
         if stacks is not None and stacks.shape[::2] == stack.shape:
             hit = (stacks == stack[:, None]).all(-1)  # (P, S): decoded by current_return
             if bool(hit.any(1).all()):
-                return actions[torch.arange(len(stack)), hit.int().argmax(1)]
+                return actions[torch.arange(len(stack)), hit.int().argmax(1), 0].clamp(-1.0, 1.0)
         return self.decode_current(node, stack[:, None])["actions"][:, 0]
 
 
