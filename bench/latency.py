@@ -99,31 +99,39 @@ def time_decision(model, cfg, R, c, repeats):
     return total / repeats, build / repeats, search / repeats
 
 
+def in_turns(deciders, repeats: int) -> list[list[float]]:
+    """Seconds of each of ``repeats`` calls ``decide(i)`` per decider, after two warm-ups each,
+    in order; the deciders take turns call by call (who goes first alternates), so that a
+    shared machine's phases of speed, which the series shows and a mean hides, fall on all of
+    them alike and their per-call differences are paired."""
+    for decide in deciders:
+        for _ in range(2):
+            decide(0)
+    times = [[] for _ in deciders]
+    for i in range(repeats):
+        for j in range(len(deciders))[:: 1 if i % 2 == 0 else -1]:
+            t = time.perf_counter()
+            deciders[j](i)
+            times[j].append(time.perf_counter() - t)
+    return times
+
+
 def single_decisions(models_, cfg, c, repeats, nodes=None, own=None) -> list[list[float]]:
-    """Seconds of each of ``repeats`` single decisions (R = 1) per planner model, after two
-    warm-ups, in order; several models take turns decision by decision (who goes first
-    alternates), so that a shared machine's phases of speed, which the series shows and a
-    mean hides, fall on all of them alike and their per-decision differences are paired.
-    ``nodes``: the roots to decide at, one after the other (``run_roots``); None: one random.
-    ``own``: a (planner cfg, nodes) per model instead (trained runs, each at its own nodes)."""
+    """Seconds of each of ``repeats`` single decisions (R = 1) per planner model, the models
+    in turns (``in_turns``). ``nodes``: the roots to decide at, one after the other
+    (``run_roots``); None: one random. ``own``: a (planner cfg, nodes) per model instead
+    (trained runs, each at its own nodes)."""
     nodes = nodes or [(*roots(1, c), None)]
     own = own or [(cfg, nodes)] * len(models_)
 
-    def decide(j, i):
-        cfg_j, nodes_j = own[j]
-        obs, ctx, pad, gens, seen = nodes_j[i % len(nodes_j)]
-        mcts.plan(models_[j], obs, ctx, pad, cfg_j, gens, seen)
+    def decider(model, cfg_j, nodes_j):
+        def decide(i):
+            obs, ctx, pad, gens, seen = nodes_j[i % len(nodes_j)]
+            mcts.plan(model, obs, ctx, pad, cfg_j, gens, seen)
 
-    for j in range(len(models_)):
-        for _ in range(2):
-            decide(j, 0)
-    times = [[] for _ in models_]
-    for i in range(repeats):
-        for j in range(len(models_))[:: 1 if i % 2 == 0 else -1]:
-            t = time.perf_counter()
-            decide(j, i)
-            times[j].append(time.perf_counter() - t)
-    return times
+        return decide
+
+    return in_turns([decider(m, *o) for m, o in zip(models_, own)], repeats)
 
 
 def same_decisions(eager, other, cfg, c, n: int, nodes=None) -> float:
@@ -133,10 +141,7 @@ def same_decisions(eager, other, cfg, c, n: int, nodes=None) -> float:
     same = 0
     for i in range(n):
         torch.manual_seed(1000 + i)
-        obs, ctx, pad, _ = roots(1, c)
-        seen = None
-        if nodes:
-            obs, ctx, pad, _, seen = nodes[i % len(nodes)]
+        obs, ctx, pad, _, seen = nodes[i % len(nodes)] if nodes else (*roots(1, c), None)
         a, b = (mcts.plan(m, obs, ctx, pad, cfg, [torch.Generator().manual_seed(i)], seen).stack
                 for m in (eager, other))  # fmt: skip
         same += bool(torch.equal(a, b))

@@ -8,7 +8,7 @@ On a shared VM the speed of one core drifts by 1.5x within minutes (other guests
 phase each ran in. This script loads the planner of git revision ``--base`` (exported with
 ``git archive`` into a temporary folder) and of the working tree side by side in one process,
 each with its own copy of the modules, and times them in turns, decision by decision, who
-goes first alternating (as ``latency.single_decisions``): a phase falls on both alike and the
+goes first alternating (``latency.in_turns``): a phase falls on both alike and the
 per-decision difference is paired. At the C = 6, M = 16, H = 3 cell (``latency.py``'s random
 models, the same weights in both), or with ``--checkpoint`` a trained run at nodes of its
 validation episodes (``latency.run_roots``, built by the working tree's code) with its own
@@ -21,7 +21,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,25 +89,21 @@ def main(args: ABConfig):
         for name in MODULES:
             sys.modules.pop(name, None)
         sys.modules.update(before)
-    versions = (base, new)
+    chosen = ({}, {})  # decision i -> the stack each version chose
 
-    def decide(v, i):
-        mcts, model, cfg, _ = v
-        obs, ctx, pad, _, seen = nodes[i % len(nodes)]
-        return mcts.plan(model, obs, ctx, pad, cfg, [torch.Generator().manual_seed(i)], seen)
+    def decider(version, j):
+        mcts, model, cfg, _ = version
 
-    for v in versions:  # warm-up (numba's compile, the allocator)
-        for i in range(2):
-            decide(v, i)
-    times, same = ([], []), 0
-    for i in range(args.repeats):
-        chosen = []
-        for j in (0, 1) if i % 2 == 0 else (1, 0):
-            t = time.perf_counter()
-            chosen.append(decide(versions[j], i).stack)
-            times[j].append(1000 * (time.perf_counter() - t))
-        same += bool(torch.equal(*chosen))
-    a, b = (np.array(t) for t in times)
+        def decide(i):
+            obs, ctx, pad, _, seen = nodes[i % len(nodes)]
+            gens = [torch.Generator().manual_seed(i)]
+            chosen[j][i] = mcts.plan(model, obs, ctx, pad, cfg, gens, seen).stack
+
+        return decide
+
+    times = lat.in_turns([decider(base, 0), decider(new, 1)], args.repeats)
+    same = sum(bool(torch.equal(chosen[0][i], chosen[1][i])) for i in range(args.repeats))
+    a, b = (1000 * np.array(t) for t in times)
     d = b - a
     res = {"base": args.base, "checkpoint": args.checkpoint, "repeats": args.repeats,
            "threads": args.threads, "base_median_ms": float(np.median(a)),

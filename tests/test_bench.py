@@ -4,6 +4,7 @@ import dataclasses
 import importlib.util
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -364,14 +365,17 @@ def test_latency_cell_of_a_trained_run_decides_at_its_validation_nodes(tiny_run,
         lat.main(lat.LatencyConfig(cell_only=True, against=str(tiny_run)))
 
 
-def test_latency_ab_pairs_a_git_revision_with_the_working_tree(tmp_path):
-    """``bench/latency_ab.py --base HEAD``: the committed planner and the working tree's, each
-    from its own modules, decide in turns; the caller's modules are left as they were."""
-    import subprocess
-
+def need_git():
+    """Skip a test of ``bench/latency_ab.py`` outside a git checkout (it exports a revision)."""
     if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"],
                       capture_output=True).returncode:  # fmt: skip
         pytest.skip("not a git checkout")
+
+
+def test_latency_ab_pairs_a_git_revision_with_the_working_tree(tmp_path):
+    """``bench/latency_ab.py --base HEAD``: the committed planner and the working tree's, each
+    from its own modules, decide in turns; the caller's modules are left as they were."""
+    need_git()
     ab = bench("latency_ab")
     res = ab.main(ab.ABConfig(base="HEAD", repeats=4, out=str(tmp_path)))
     saved = json.loads((tmp_path / "latency_ab.json").read_text())
@@ -389,11 +393,7 @@ def test_latency_ab_pairs_a_git_revision_with_the_working_tree(tmp_path):
 def test_latency_ab_times_a_trained_run_as_a_script(tiny_run, tmp_path):
     """``python bench/latency_ab.py --base HEAD --checkpoint RUN`` (a script: its modules are
     its own): both planners decide at the run's validation nodes."""
-    import subprocess
-
-    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"],
-                      capture_output=True).returncode:  # fmt: skip
-        pytest.skip("not a git checkout")
+    need_git()
     r = subprocess.run([sys.executable, "bench/latency_ab.py", "--base", "HEAD", "--checkpoint",
                         str(tiny_run), "--repeats", "2", "--out", str(tmp_path)],
                        cwd=ROOT, capture_output=True, text=True)  # fmt: skip
