@@ -127,21 +127,17 @@ class PlannerModel(Protocol):
         """n completions ``(P, n, D)`` of prefixes ``(P, d)`` drawn from the prior with
         uniforms ``u`` ``(P, n, D)`` (``act_mean``)."""
 
-    def current_return(self, node, stacks, source: str = "code"):
-        """Decoded G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and an
-        opaque state of those candidates for ``decode_next`` (the real model: the decoder's
-        keys / values after them, so the outcomes never decode a candidate again).
-        ``source="context"`` (``value=context`` only): (G^(L), G) ``(P, S)`` each in place
-        of the G^(L), predicted from the node's context and the candidate's actions, not
-        what its code remembers."""
-
     def sample_outcomes(self, node, stacks, n: int, u, temperature, top):
         """n next-step stacks per candidate ``(P, S, n, D)``; u ``(P, S, n, D)``."""
 
-    def decode_next(self, node, current, outcomes):
-        """Decoded G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token
-        after each candidate (``current``: its state from ``current_return``) for outcome
-        stacks ``(P, S, n, D)``."""
+    def decode_candidates(self, node, stacks, outcomes, source: str = "code"):
+        """(value, G ``(P, S, n)``, observation ``(P, S, n, obs_dim)``) for candidate stacks
+        ``(P, S, D)`` and their outcome stacks ``(P, S, n, D)``: value is the decoded G^(L)
+        of the current token ``(P, S)``, and G and the observation are the next token's
+        after each candidate for each outcome (the real model decodes both in one pass
+        over the node's cached context). ``source="context"`` (``value=context`` only):
+        (G^(L), G) ``(P, S)`` each as the value, predicted from the node's context and the
+        candidate's actions, not what its code remembers."""
 
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, d)``, d <= D (``(P, S,
@@ -235,16 +231,13 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     ``(P, S, N, D)``: G^(L) from the decoder's current-step head, N outcome stacks from the
     prior, decoded. -> score ``mean_n(G^(L) + gamma^L G(next))`` ``(P, S)``, G^(L) ``(P, S)``,
     G(next) ``(P, S, N)``, next observations ``(P, S, N, obs_dim)``."""
-    if cfg.value == "context":  # NOTE(deviation): not the paper's (off by default)
-        (GL, Q), current = model.current_return(node, stacks, source="context")
-    else:
-        GL, current = model.current_return(node, stacks)
     outcomes = model.sample_outcomes(
         node, stacks, u.shape[2], u, cfg.sample_temperature, cfg.sample_top
     )
-    G_next, obs_next = model.decode_next(node, current, outcomes)
-    if cfg.value == "context":  # the outcomes give the children's observations only
-        return Q, GL, G_next, obs_next
+    if cfg.value == "context":  # NOTE(deviation): not the paper's (off by default)
+        (GL, Q), G_next, obs_next = model.decode_candidates(node, stacks, outcomes, "context")
+        return Q, GL, G_next, obs_next  # the outcomes give the children's observations only
+    GL, G_next, obs_next = model.decode_candidates(node, stacks, outcomes)
     if cfg.value == "gl-only":
         return GL, GL, G_next, obs_next
     # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next

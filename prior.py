@@ -569,7 +569,8 @@ class LatentModel:
     later query of that node's candidates and outcomes runs only the new positions against
     those cached keys/values. The decoder is causal, so a candidate's G^(L) and macro-action
     come from (context, candidate) alone and the next token's G and observation from
-    (context, candidate, outcome). ``current_return`` leaves its candidates' decoded
+    (context, candidate, outcome): one pass decodes a candidate and its outcomes side by
+    side (``decode_candidates``), which leaves the candidates' decoded
     macro-actions in the node's state, where ``macro_action`` reads the chosen stack's (the
     planner's executed one is a root candidate: no second decode). Every query runs in
     ``torch.inference_mode`` (no autograd bookkeeping at all, about a tenth of a decision):
@@ -618,55 +619,59 @@ class LatentModel:
         u = torch.zeros(h.shape[0], 1, self.prior.cfg.depth, device=h.device)  # unused at T 0
         return self.prior.sample_from(h, 1, 1, 0.0, 1, u)[0][:, 0]
 
-    def _decode(self, node, stacks, past=None, start=None):
-        """Decode stacks ``(P, S, s, D)`` placed after each node's context (or after ``past``,
-        a cache whose rows the S rows of a node share in groups, from position ``start``)
-        -> fields of the s new positions ``(P, S, s, ...)``, and the extended cache."""
+    def _decode(self, node, stacks, branches: int = 0):
+        """Decode stacks ``(P, S, s, D)`` placed after each node's context (``branches``: the
+        first of the s and alternatives for the token after it, ``rqvae.RQVAE.decode_z``)
+        -> fields of the s new positions ``(P, S, s, ...)``."""
         P, S, s, D = stacks.shape
         obs = node["obs"].repeat_interleave(S, 0)
         pad = torch.zeros(P * S, s, dtype=torch.bool, device=stacks.device)
-        x, cache = self.rq.decode(
-            stacks.reshape(P * S, s, D),
-            pad,
-            obs,
-            node["dcache"] if past is None else past,
-            start=self.c if start is None else start,
+        x, _ = self.rq.decode(
+            stacks.reshape(P * S, s, D), pad, obs, node["dcache"], self.c, branches=branches
         )
-        return self.rq.fields(x.reshape(P, S, s, -1)), cache
+        return self.rq.fields(x.reshape(P, S, s, -1))
 
     @torch.inference_mode()
     def decode_current(self, node, stacks) -> dict:
         """The current token decoded for candidate stacks ``(P, S, D)``: ``GL`` and ``G``
         ``(P, S)``, ``actions`` ``(P, S, L, act_dim)`` clipped to [-1, 1], ``obs``."""
-        f, _ = self._decode(node, stacks.unsqueeze(2))
+        f = self._decode(node, stacks.unsqueeze(2))
         out = {k: v[:, :, 0] for k, v in f.items()}
         out["actions"] = out["actions"].clamp(-1.0, 1.0)
         return out
 
     @torch.inference_mode()
-    def current_return(self, node, stacks, source: str = "code"):
-        """G^(L) of the current token ``(P, S)`` for stacks ``(P, S, D)``, and what
-        ``decode_next`` continues from: the decoder's cache after the candidates. ``source``
-        ``code``: the G^(L) the decoder reads from the stack (the paper's); ``context``: the
-        prior's value read-out of the node's state and the stack's decoded actions, (G^(L),
-        G) each ``(P, S)`` in place of the G^(L) (``value_loss``; planner ``value=context``)."""
+    def decode_candidates(self, node, stacks, outcomes, source: str = "code"):
+        """Alg. steps 2 and 4 in one decoder pass: candidate stacks ``(P, S, D)`` as the
+        current token, each followed by its n outcome stacks ``(P, S, n, D)`` as alternatives
+        for the next one (side by side, each reading the context, its candidate and itself)
+        -> (value, G ``(P, S, n)``, observation ``(P, S, n, obs_dim)`` of the next token).
+
+        value ``source="code"``: the G^(L) ``(P, S)`` the decoder reads from the stack (the
+        paper's); ``"context"``: the prior's value read-out of the node's state and the
+        stack's decoded actions, (G^(L), G) each ``(P, S)`` (``value_loss``; planner
+        ``value=context``). The candidates' decoded macro-actions stay in the node, where
+        ``macro_action`` reads the executed one (a root candidate): no second decode."""
         if source not in ("code", "context"):
-            raise ValueError(f"current_return: source {source!r} is not 'code' or 'context'")
-        f, cache = self._decode(node, stacks.unsqueeze(2))
-        # the candidates' macro-actions, decoded with their G^(L): the one plan executes is
-        # among the root's (macro_action reads it here instead of decoding it again)
-        node["decoded"] = (stacks, f["actions"])  # (P, S, 1, L, act_dim), unclipped
+            raise ValueError(f"decode_candidates: source {source!r} is not 'code' or 'context'")
+        P, S, n, _ = outcomes.shape
+        f = self._decode(node, torch.cat([stacks.unsqueeze(2), outcomes], 2), n)
+        node["decoded"] = (stacks, f["actions"][:, :, :1])  # (P, S, 1, L, act_dim), unclipped
+        G, obs = f["G"][:, :, 1:], f["obs"][:, :, 1:]
         if source == "code":
-            return f["GL"][:, :, 0], cache
+            return f["GL"][:, :, 0], G, obs
         if not hasattr(self.prior, "value_head"):
             raise ValueError(
                 "--planner.value context reads the prior's value read-out, which this prior "
                 "has not: train it with --prior.value-loss 1 (or plan with value=full)"
             )
-        P, S, _ = stacks.shape
         acts = f["actions"][:, :, 0].clamp(-1.0, 1.0).flatten(-2)  # (P, S, L * act_dim)
         h = node["h"].unsqueeze(1).expand(P, S, -1)
-        return self.prior.context_value(h, acts), cache
+        return self.prior.context_value(h, acts), G, obs
+
+    def current_return(self, node, stacks, source: str = "code"):
+        """``decode_candidates``' value of stacks ``(P, S, D)`` alone (no outcomes)."""
+        return self.decode_candidates(node, stacks, stacks[:, :, None][:, :, :0], source)[0]
 
     @torch.inference_mode()
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
@@ -679,15 +684,6 @@ class LatentModel:
         return out.reshape(P, S, n, D)
 
     @torch.inference_mode()
-    def decode_next(self, node, current, outcomes):
-        """G ``(P, S, n)`` and observation ``(P, S, n, obs_dim)`` of the next token, from the
-        cache ``current`` of ``current_return`` (rows: the P * S candidates, whose n outcomes
-        share their keys/values)."""
-        P, S, n, D = outcomes.shape
-        f, _ = self._decode(node, outcomes.reshape(P, S * n, 1, D), current, self.c + 1)
-        return f["G"][..., 0].reshape(P, S, n), f["obs"][..., 0, :].reshape(P, S, n, -1)
-
-    @torch.inference_mode()
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, d)`` (``(P, S, L,
         act_dim)`` of ``(P, S, d)``), clipped to [-1, 1]."""
@@ -695,7 +691,7 @@ class LatentModel:
             return self.decode_current(node, stack)["actions"]
         stacks, actions = node.get("decoded", (None, None))
         if stacks is not None and stacks.shape[::2] == stack.shape:
-            hit = (stacks == stack[:, None]).all(-1)  # (P, S): decoded by current_return
+            hit = (stacks == stack[:, None]).all(-1)  # (P, S): decoded by decode_candidates
             if bool(hit.any(1).all()):
                 return actions[torch.arange(len(stack)), hit.int().argmax(1), 0].clamp(-1.0, 1.0)
         return self.decode_current(node, stack[:, None])["actions"][:, 0]

@@ -278,14 +278,18 @@ class Block(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, past=None, rows: int | None = None):
+    def forward(self, x, past=None, rows: int | None = None, own=None):
         """``rows``: the output of the last ``rows`` positions only (0: none; the cache still
-        holds every position's keys / values): what a planner's pass reads of its last block."""
+        holds every position's keys / values): what a planner's pass reads of its last block.
+        ``own`` ``(T, T)`` bool: which of this call's positions each attends to (None:
+        causal), e.g. several continuations of one position side by side."""
         B, T, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).split(C, -1)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
         present = [*(past or []), (k, v)]
         if rows is not None and rows < T:
+            if own is not None:
+                raise ValueError("Block: rows < T needs the causal mask (own=None)")
             if rows == 0:
                 return x[:, :0], present
             # the last rows' queries against every key: prefix_attention with the earlier
@@ -294,17 +298,18 @@ class Block(nn.Module):
             past = [*(past or []), (k[:, :, : T - rows], v[:, :, : T - rows])]
             k, v, T = k[:, :, T - rows :], v[:, :, T - rows :], rows
         if past is None:
-            y = attention(q, k, v, None, self.dropout if self.training else 0.0)
+            y = attention(q, k, v, own, self.dropout if self.training else 0.0)
         else:
-            y = prefix_attention(q, k, v, past)  # (B, nh, T, hs)
+            y = prefix_attention(q, k, v, past, own)  # (B, nh, T, hs)
         drop = self.drop if self.training and self.dropout else (lambda t: t)  # eval: no op
         x = x + drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
         x = x + drop(self.mlp(self.ln2(x)))
         return x, present
 
 
-def prefix_attention(q, k, v, prefix) -> torch.Tensor:
-    """T new positions attending causally to themselves and to all of a cached prefix.
+def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
+    """T new positions attending causally to themselves (or as the ``(T, T)`` bool mask
+    ``own`` says) and to all of a cached prefix.
 
     q / k / v ``(B, nh, T, hs)`` the new positions; ``prefix`` the cache of the positions
     before them, a list of segments ``(k_s, v_s)`` ``(B_s, nh, T_s, hs)`` in position order,
@@ -319,7 +324,8 @@ def prefix_attention(q, k, v, prefix) -> torch.Tensor:
         if B % pk.shape[0]:
             raise ValueError(f"a cache of {pk.shape[0]} rows cannot serve {B} rows")
         groups.append(B // pk.shape[0])
-    own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
+    if own is None:
+        own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
     scores = [
         torch.einsum("bgnth,bnsh->bgnts", q.reshape(-1, g, nh, T, hs), pk).reshape(B, nh, T, -1)
         for g, (pk, _) in zip(groups, prefix)
@@ -343,11 +349,13 @@ class CausalTransformer(nn.Module):
         self.blocks = nn.ModuleList(Block(width, n_head, dropout) for _ in range(n_layer))
         self.ln_f = nn.LayerNorm(width)
 
-    def forward(self, x, past=None, rows: int | None = None):
-        """``rows``: the output at the last ``rows`` positions only (``Block``); None = all."""
+    def forward(self, x, past=None, rows: int | None = None, own=None):
+        """``rows``: the output at the last ``rows`` positions only (``Block``); None = all.
+        ``own``: the new positions' mask among themselves (``Block``); None = causal."""
         present, last = [], len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x, kv = block(x, None if past is None else past[i], rows if i == last else None)
+            kv_in = None if past is None else past[i]
+            x, kv = block(x, kv_in, rows if i == last else None, own)
             present.append(kv)
         return self.ln_f(x), present
 
@@ -390,15 +398,25 @@ class RQVAE(nn.Module):
         h = torch.where(pad.unsqueeze(-1), self.pad, h) + self.enc_pos[: h.shape[1]]
         return self.enc_out(self.encoder(h)[0])
 
-    def decode_z(self, z_hat, pad, obs, past=None, start: int = 0, rows: int | None = None):
+    def decode_z(
+        self, z_hat, pad, obs, past=None, start: int = 0, rows: int | None = None, branches=0
+    ):
         """Quantized ``(B, T', d)`` at chunk positions ``start .. start+T'-1``, pad ``(B, T')``,
         normalized current observation ``(B, obs_dim)``, and the cache ``past`` of positions
         ``0 .. start-1`` -> reconstructed normalized tokens ``(B, T', F)`` (with ``rows``:
-        of the last ``rows`` positions only, ``(B, rows, F)``), cache."""
+        of the last ``rows`` positions only, ``(B, rows, F)``), cache. ``branches`` n > 0:
+        the T' = 1 + n new tokens are one token at ``start`` and n alternatives for the
+        token after it, each reading the prefix, the first token and itself only (``n``
+        continuations decoded side by side; their keys / values are not a usable cache)."""
         h = self.dec_in(z_hat)
         h = torch.where(pad.unsqueeze(-1), self.pad, h)
-        h = h + self.dec_pos[start : start + h.shape[1]] + self.obs_adapter(obs).unsqueeze(1)
-        h, present = self.decoder(h, past, rows)
+        pos, own = self.dec_pos[start : start + h.shape[1]], None
+        if branches:
+            pos = self.dec_pos[[start] + [start + 1] * branches]
+            own = torch.eye(1 + branches, dtype=torch.bool, device=h.device)
+            own[:, 0] = True
+        h = h + pos + self.obs_adapter(obs).unsqueeze(1)
+        h, present = self.decoder(h, past, rows, own)
         return self.dec_out(h), present
 
     def current_obs(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -491,15 +509,17 @@ class RQVAE(nn.Module):
         return self.codebook[codes].sum(-2)
 
     @torch.no_grad()
-    def decode(self, codes, pad, obs, past=None, start: int = 0, rows: int | None = None):
+    def decode(
+        self, codes, pad, obs, past=None, start: int = 0, rows: int | None = None, branches=0
+    ):
         """Code stacks ``(N, T', D)`` at positions ``start ..``, pad ``(N, T')``, current
         observation in env units ``(N, obs_dim)``, optional cache of the positions before (of
         N rows, or of fewer rows that consecutive groups of the N share: ``prefix_attention``)
         -> tokens in env units ``(N, T', F)`` (``rows``: the last ``rows`` only; 0 = the cache
-        alone), cache (see ``decode_z``)."""
+        alone; ``branches``: one token and alternatives for the next, ``decode_z``), cache."""
         o = self.cfg.layout.obs
         obs_n = (obs - self.norm_mean[o]) / self.norm_std[o]
-        x, present = self.decode_z(self.embed(codes), pad, obs_n, past, start, rows)
+        x, present = self.decode_z(self.embed(codes), pad, obs_n, past, start, rows, branches)
         return x * self.norm_std + self.norm_mean, present
 
     def fields(self, x: torch.Tensor) -> dict:

@@ -63,9 +63,9 @@ def chosen_returns(run: config.Run, decision) -> dict:
     m = run.model
     node = m.node(decision.obs, decision.codes, decision.pad, decision.seen)
     stack = decision.plan.stack[:, None]
-    out = {"code": m.current_return(node, stack)[0][:, 0].cpu().numpy()}
+    out = {"code": m.current_return(node, stack)[:, 0].cpu().numpy()}
     if hasattr(m.prior, "value_head"):
-        GL = m.current_return(node, stack, source="context")[0][0]  # (its G^(L), G)
+        GL = m.current_return(node, stack, source="context")[0]  # (its G^(L), G)
         out["context"] = GL[:, 0].cpu().numpy()
     return out
 

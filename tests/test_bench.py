@@ -298,7 +298,7 @@ def test_latency_breakdown_times_every_planner_call():
     lat = bench("latency")
     cfg = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["tiny"])
     parts = lat.breakdown(lat.models(2), cfg, 2, repeats=1)
-    calls = {"node", "sample", "current_return", "sample_outcomes", "decode_next"}
+    calls = {"node", "sample", "sample_outcomes", "decode_candidates"}
     assert calls | {"macro_action", "other"} == set(parts)
     assert all(parts[k] > 0 for k in calls)
     ops = lat.op_profile(lat.models(2), cfg, 2, decisions=1, top=5)
@@ -317,7 +317,7 @@ def test_latency_cell_at_a_small_width_keeps_every_other_size(tmp_path):
     saved = json.loads((tmp_path / "latency_w8_cell.json").read_text())
     assert saved["width"] == 8 and saved["median_ms"] == res["median_ms"] >= saved["min_ms"] > 0
     assert len(saved["times_ms"]) == 2
-    assert set(saved["breakdown_ms"]) >= {"node", "decode_next", "other"}
+    assert set(saved["breakdown_ms"]) >= {"node", "decode_candidates", "other"}
 
 
 def test_latency_compiled_planner_decides_as_the_eager_one():

@@ -35,17 +35,15 @@ class Fake:
     def greedy(self, node):
         return torch.zeros(node["obs"].shape[0], 1, dtype=torch.long)
 
-    def current_return(self, node, stacks, source="code"):
-        v = self._v(stacks[..., 0])  # value=context: G^(L) -v, G -2v (the reverse order)
-        return (v if source == "code" else (-v, -2 * v)), stacks
-
     def sample_outcomes(self, node, stacks, n, u, temperature, top):
         return (u * self.K).long()
 
-    def decode_next(self, node, stacks, outcomes):  # stacks: current_return's state
+    def decode_candidates(self, node, stacks, outcomes, source="code"):
+        v = self._v(stacks[..., 0])  # value=context: G^(L) -v, G -2v (the reverse order)
         G = self.next_scale * self._v(outcomes[..., 0])
         obs = node["obs"][:, None, None] + stacks.float().unsqueeze(2)  # remembers the path
-        return G, obs.expand(*outcomes.shape[:3], -1)
+        value = v if source == "code" else (-v, -2 * v)
+        return value, G, obs.expand(*outcomes.shape[:3], -1)
 
     def macro_action(self, node, stack):
         return stack.float().unsqueeze(-1).expand(-1, 3, 2)

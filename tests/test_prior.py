@@ -293,8 +293,8 @@ def test_latent_model_cached_queries_match_full_passes(reads):
     node = model.node(obs, ctx, pad, seen)
     stacks = torch.randint(8, (P, S, 2))
     outcomes = torch.randint(8, (P, S, n, 2))
-    GL, current = model.current_return(node, stacks)
-    G, o = model.decode_next(node, current, outcomes)
+    GL, G, o = model.decode_candidates(node, stacks, outcomes)
+    torch.testing.assert_close(model.current_return(node, stacks), GL, atol=1e-5, rtol=1e-5)
     acts = model.macro_action(node, stacks[:, 0])
     nopad = torch.zeros(P, 2, dtype=torch.bool)
     for s in range(S):
@@ -309,7 +309,7 @@ def test_latent_model_cached_queries_match_full_passes(reads):
                 torch.testing.assert_close(
                     acts, f["actions"][:, 3].clamp(-1, 1), atol=1e-5, rtol=1e-5
                 )
-    # a candidate's macro-action is read from its current_return decode; any other stack (here
+    # a candidate's macro-action is read from its decode_candidates pass; any other stack (here
     # in row 0 only) is decoded afresh, and the answer is the same either way
     fresh = {k: v for k, v in node.items() if k != "decoded"}
     other = stacks[:, 1].clone()
@@ -438,7 +438,7 @@ def test_value_loss_reads_the_return_from_the_context_and_the_actions():
 
 
 def test_the_planner_reads_the_value_read_out_of_the_candidates_decoded_actions():
-    """``current_return(source="context")``: the read-out of the node's state and each
+    """``decode_candidates(source="context")``: the read-out of the node's state and each
     candidate's decoded, clipped macro-action; the outcomes decode the same either way; a
     prior without the read-out is a clear error."""
     torch.manual_seed(0)
@@ -446,22 +446,20 @@ def test_the_planner_reads_the_value_read_out_of_the_candidates_decoded_actions(
     obs, ctx, pad = torch.randn(4, 3), torch.randint(8, (4, 2, 2)), torch.zeros(4, 2).bool()
     stacks, outcomes = torch.randint(8, (4, 5, 2)), torch.randint(8, (4, 5, 3, 2))
     with pytest.raises(ValueError, match="--prior.value-loss"):
-        model.current_return(model.node(obs, ctx, pad), stacks, source="context")
+        model.decode_candidates(model.node(obs, ctx, pad), stacks, outcomes, source="context")
     cfg = dataclasses.replace(model.prior.cfg, value_loss=1.0, action_size=4)
     model.prior = prior.build(cfg, value_stats=((3.0, 30.0), (2.0, 9.0))).eval()
     node = model.node(obs, ctx, pad)
-    code, cache = model.current_return(node, stacks)
-    (GL, G), cache2 = model.current_return(node, stacks, source="context")
+    code, *nxt = model.decode_candidates(node, stacks, outcomes)
+    (GL, G), *nxt2 = model.decode_candidates(node, stacks, outcomes, source="context")
     acts = model.decode_current(node, stacks)["actions"].flatten(-2)  # clipped
     want = model.prior.context_value(node["h"].unsqueeze(1).expand(-1, 5, -1), acts)
     torch.testing.assert_close(GL, want[0])
     torch.testing.assert_close(G, want[1])
     assert not torch.allclose(GL, code)
     with pytest.raises(ValueError, match="'code' or 'context'"):
-        model.current_return(node, stacks, source="full")
-    for a, b in zip(
-        model.decode_next(node, cache, outcomes), model.decode_next(node, cache2, outcomes)
-    ):
+        model.decode_candidates(node, stacks, outcomes, source="full")
+    for a, b in zip(nxt, nxt2):
         torch.testing.assert_close(a, b)
 
 

@@ -167,6 +167,17 @@ def test_planner_api_and_checkpoint_round_trip(sampler):
             assert torch.equal(a, b) and torch.equal(a, z)
     tail0, _ = model.decode(codes[:, 3:], ch.pad[:, 3:], obs_env, cache0, start=3)
     torch.testing.assert_close(tail0, tail)
+    # branches: the current token and three alternatives for the next side by side, each
+    # the same as decoding (context, current, that alternative) as a sequence
+    alt = torch.randint(cfg.codebook_size, (6, 3, 2))
+    nopad = torch.zeros(6, 4, dtype=torch.bool)
+    side, _ = model.decode(torch.cat([codes[:, 3:4], alt], 1), nopad, obs_env, cache0, start=3,
+                           branches=3)  # fmt: skip
+    assert side.shape == (6, 4, x.shape[-1])
+    for j in range(3):
+        seq = torch.cat([codes[:, :4], alt[:, j : j + 1]], 1)
+        one, _ = model.decode(seq, ch.pad, obs_env)
+        torch.testing.assert_close(side[:, [0, 1 + j]], one[:, 3:], atol=1e-5, rtol=1e-5)
     assert model.embed(codes).shape == (6, 5, cfg.code_dim)
 
     ckpt = model.checkpoint()
