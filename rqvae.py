@@ -284,8 +284,8 @@ class Block(nn.Module):
         ``own`` ``(T, T)`` bool: which of this call's positions each attends to (None:
         causal), e.g. several continuations of one position side by side."""
         B, T, C = x.shape
-        q, k, v = self.qkv(self.ln1(x)).split(C, -1)
-        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
+        qkv = self.qkv(self.ln1(x)).view(B, T, 3, self.n_head, C // self.n_head)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # each (B, nh, T, hs)
         present = [*(past or []), (k, v)]
         if rows is not None and rows < T:
             if own is not None:
@@ -324,12 +324,15 @@ def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
         if B % pk.shape[0]:
             raise ValueError(f"a cache of {pk.shape[0]} rows cannot serve {B} rows")
         groups.append(B // pk.shape[0])
-    if own is None:
-        own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
+    own_scores = q @ k.transpose(-2, -1)
+    if own is not None or T > 1:  # (a single new position attends to itself)
+        if own is None:
+            own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
+        own_scores = own_scores.masked_fill(~own, float("-inf"))
     scores = [
         torch.einsum("bgnth,bnsh->bgnts", q.reshape(-1, g, nh, T, hs), pk).reshape(B, nh, T, -1)
         for g, (pk, _) in zip(groups, prefix)
-    ] + [(q @ k.transpose(-2, -1)).masked_fill(~own, float("-inf"))]
+    ] + [own_scores]
     att = torch.cat(scores, -1).softmax(-1).split([s.shape[-1] for s in scores], -1)
     y = att[-1] @ v
     for a, g, (_, pv) in zip(att, groups, prefix):
