@@ -2,6 +2,7 @@
 
     python bench/latency_ab.py --base 66d8220 [--repeats 120] [--threads 1]
     python bench/latency_ab.py --base 66d8220 --checkpoint runs/<run> --repeats 120
+    python bench/latency_ab.py --base 66d8220 --roots 9 --repeats 40     # batched, as evaluate.py
 
 On a shared VM the speed of one core drifts by 1.5x within minutes (other guests' load:
 ``steal`` in ``/proc/stat``), so two versions timed one after the other differ by whichever
@@ -12,7 +13,8 @@ goes first alternating (``latency.in_turns``): a phase falls on both alike and t
 per-decision difference is paired. At the C = 6, M = 16, H = 3 cell (``latency.py``'s random
 models, the same weights in both), or with ``--checkpoint`` a trained run at nodes of its
 validation episodes (``latency.run_roots``, built by the working tree's code) with its own
-planner settings. Prints and writes (``latency_ab[_<run>].json``) both medians, the paired
+planner settings; ``--roots R``: R nodes planned in one batched call, as the evaluation plans
+its running episodes. Prints and writes (``latency_ab[_<run>].json``) both medians, the paired
 difference +- its standard error and how often both chose the same stack.
 """
 
@@ -40,6 +42,9 @@ class ABConfig:
     """A trained run to time instead of random models (its validation data must be at hand)."""
     repeats: int = 120
     """Paired decisions (one of each version per decision)."""
+    roots: int = 1
+    """R: decision nodes planned in one batched call (the evaluation plans all its running
+    episodes at once: about 9 in the default's)."""
     threads: int = 1
     out: str = "bench/results"
 
@@ -63,6 +68,14 @@ def load(repo: Path, checkpoint: str):
     return mcts, model, cfg, lat
 
 
+def batched(nodes: list[tuple]) -> tuple:
+    """``latency.run_roots``' single nodes (obs, ctx, pad, generator, seen) as one batch of R
+    roots (the generators are the caller's: one per root)."""
+    obs, ctx, pad, _, seen = zip(*nodes)
+    cat = lambda xs: None if xs[0] is None else torch.cat(xs)
+    return cat(obs), cat(ctx), cat(pad), None, cat(seen)
+
+
 def exported(rev: str, into: Path) -> Path:
     """The files of git revision ``rev`` of this repository, unpacked into ``into``."""
     try:
@@ -82,9 +95,11 @@ def main(args: ABConfig):
             base = load(exported(args.base, Path(tmp)), args.checkpoint)
         new = load(ROOT, args.checkpoint)
         lat = new[3]  # the nodes, while its modules are the imported ones (type hints)
-        nodes = [(*lat.roots(1, 6), None)]
+        R = args.roots
+        nodes = [(*lat.roots(R, 6), None)]
         if args.checkpoint:
-            nodes = lat.run_roots(lat.config.load_run(args.checkpoint), args.repeats)
+            each = lat.run_roots(lat.config.load_run(args.checkpoint), args.repeats * R)
+            nodes = [batched(each[i * R : (i + 1) * R]) for i in range(args.repeats)]
     finally:  # the caller's modules back (a test's, say): only the two planners hold these
         for name in MODULES:
             sys.modules.pop(name, None)
@@ -96,7 +111,7 @@ def main(args: ABConfig):
 
         def decide(i):
             obs, ctx, pad, _, seen = nodes[i % len(nodes)]
-            gens = [torch.Generator().manual_seed(i)]
+            gens = [torch.Generator().manual_seed(i * len(obs) + r) for r in range(len(obs))]
             chosen[j][i] = mcts.plan(model, obs, ctx, pad, cfg, gens, seen).stack
 
         return decide
@@ -106,6 +121,7 @@ def main(args: ABConfig):
     a, b = (1000 * np.array(t) for t in times)
     d = b - a
     res = {"base": args.base, "checkpoint": args.checkpoint, "repeats": args.repeats,
+           "roots": args.roots,
            "threads": args.threads, "base_median_ms": float(np.median(a)),
            "new_median_ms": float(np.median(b)), "base_min_ms": float(a.min()),
            "new_min_ms": float(b.min()), "new_minus_base_ms": float(d.mean()),
@@ -116,11 +132,13 @@ def main(args: ABConfig):
         f"{args.base}: median {res['base_median_ms']:.1f} ms (min {a.min():.1f}); working "
         f"tree: median {res['new_median_ms']:.1f} ms (min {b.min():.1f}); working tree - "
         f"{args.base}: {d.mean():+.2f} +- {res['new_minus_base_se']:.2f} ms per decision "
-        f"({args.repeats} paired); the same chosen stack in {same} of {args.repeats}"
+        f"({args.repeats} paired, R = {args.roots}); the same chosen stacks in {same} of "
+        f"{args.repeats}"
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     name = "latency_ab" + (f"_{Path(args.checkpoint).name}" if args.checkpoint else "")
+    name += f"_R{args.roots}" if args.roots > 1 else ""
     (out / f"{name}.json").write_text(json.dumps(res, indent=1))
     return res
 

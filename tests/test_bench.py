@@ -391,15 +391,16 @@ def test_latency_ab_pairs_a_git_revision_with_the_working_tree(tmp_path):
 
 
 def test_latency_ab_times_a_trained_run_as_a_script(tiny_run, tmp_path):
-    """``python bench/latency_ab.py --base HEAD --checkpoint RUN`` (a script: its modules are
-    its own): both planners decide at the run's validation nodes."""
+    """``python bench/latency_ab.py --base HEAD --checkpoint RUN --roots 2`` (a script: its
+    modules are its own): both planners decide at the run's validation nodes, two a call."""
     need_git()
     r = subprocess.run([sys.executable, "bench/latency_ab.py", "--base", "HEAD", "--checkpoint",
-                        str(tiny_run), "--repeats", "2", "--out", str(tmp_path)],
+                        str(tiny_run), "--repeats", "2", "--roots", "2", "--out", str(tmp_path)],
                        cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    saved = json.loads((tmp_path / f"latency_ab_{tiny_run.name}.json").read_text())
+    saved = json.loads((tmp_path / f"latency_ab_{tiny_run.name}_R2.json").read_text())
     assert saved["checkpoint"] == str(tiny_run) and len(saved["new_ms"]) == 2
+    assert saved["roots"] == 2 and "R = 2" in r.stdout
 
 
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
