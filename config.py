@@ -19,6 +19,7 @@ the stage configs by ``sync``; passing them to a stage directly is an error (``D
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import typing
@@ -422,6 +423,35 @@ def load_stage(path: Path, device="cpu", finished: bool = False) -> dict:
             f"{path} is a partial checkpoint; finish it with `python train.py --resume {run}`"
         )
     return ck
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep freed blocks for reuse instead of handing them back to the OS.
+
+    glibc serves blocks above a threshold (128 KB at first, rising with use) by ``mmap`` and
+    trims the heap's free top, so the next batch's activations come back as fresh pages: one
+    page fault per 4 KB, about 3 us each on a VM. The planner takes about 400 of them a
+    decision at R = 1 and 4600 a batched call at R = 9, training about 1800 a step; with the
+    thresholds raised (``mallopt``: mmap above 32 MB only, the most glibc allows; trim above
+    1 GB) about a tenth of that (docs/benchmarks.md). Only the allocator changes, never a
+    number; the cost is that a process keeps its peak memory mapped. -> whether it applied
+    (False off glibc, e.g. macOS or musl, which keep their own policy)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    )
+
+
+def setup_process(threads: int) -> None:
+    """A compute process's setup: ``threads`` torch CPU threads (0 = torch's default) and
+    ``keep_freed_memory``."""
+    if threads:
+        torch.set_num_threads(threads)
+    keep_freed_memory()
 
 
 def device_of(name: str) -> str:

@@ -775,8 +775,7 @@ def cli(argv=None) -> EvalConfig:
 def main(cfg: EvalConfig) -> dict:
     if not cfg.checkpoint:
         raise ValueError("pass --checkpoint runs/<run> (a directory written by train.py)")
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    config.setup_process(cfg.threads)
     dev = config.device_of(cfg.device)
     res = evaluate(cfg.checkpoint, cfg.eval, cfg.planner, cfg.compare, cfg.out or None, dev)
     if cfg.against:  # the other run with its own planner, the same --compare settings

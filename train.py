@@ -331,8 +331,7 @@ def init_ranks(device: str) -> tuple[Ranks, str]:
 
 def train_one(cfg: TrainConfig, ranks: Ranks | None = None, device=None) -> Path:
     """Train one seed on its dataset; returns the run directory."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    config.setup_process(cfg.threads)
     return fit(cfg, config.load_episodes(cfg), ranks, device)
 
 

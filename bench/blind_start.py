@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -61,7 +60,7 @@ class BlindStart:
 
 
 def main(args: BlindConfig) -> Path:
-    torch.set_num_threads(1)
+    config.setup_process(1)
     T = envs.get_spec("pen").max_steps
     if not 0 <= args.blind < T:
         raise ValueError(f"--blind {args.blind}: give 0 .. {T - 1} steps")

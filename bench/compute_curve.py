@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -164,8 +163,7 @@ def plot(points: list[dict], path: Path) -> None:
 def main(cc: CurveConfig) -> list[dict]:
     if not cc.runs:
         raise ValueError("name the runs: python bench/compute_curve.py runs/<a> runs/<b>")
-    if cc.threads:
-        torch.set_num_threads(cc.threads)
+    config.setup_process(cc.threads)
     cfgs = [config.load_config(r) for r in cc.runs]
     tasks = {(c.env, c.dataset, c.pomdp) for c in cfgs}
     if len(tasks) > 1:

@@ -191,7 +191,7 @@ def sensitivity(run: config.Run, ch, field: slice, shift: float) -> dict:
 
 
 def main(args: ProbeConfig) -> dict:
-    torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     run = config.load_run(args.checkpoint)
     cfg = run.cfg
     ch, target, names = held_out_chunks(cfg, run.norm, args.chunks, args.before)

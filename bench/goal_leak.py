@@ -88,7 +88,7 @@ def rollout_obs(act, seeds, before: int, masked_input: bool) -> np.ndarray:
 
 
 def main(args: LeakConfig) -> dict:
-    torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     cfg = config.load_config(args.checkpoint)
     if cfg.env != "pen" or not cfg.pomdp:
         raise ValueError(f"{args.checkpoint} is a {cfg.env} run (pomdp {cfg.pomdp}); this "

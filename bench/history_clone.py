@@ -187,7 +187,7 @@ def summarize(args: HistoryConfig) -> dict:
 def main(args: HistoryConfig) -> dict:
     if args.summary:
         return summarize(args)
-    torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     cfg = config.load_config(args.checkpoint)
     if cfg.env not in envs.ADROIT:
         raise ValueError(f"{cfg.env}: this diagnostic is for the Adroit POMDP runs")

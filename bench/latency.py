@@ -287,8 +287,7 @@ def main(args: LatencyConfig):
         raise SystemExit("--checkpoint times the C = 6, M = 16, H = 3 cell only: add --cell-only")
     if args.against and (not args.checkpoint or args.compile):
         raise SystemExit("--against times a second run beside --checkpoint's (not --compile)")
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])

@@ -95,6 +95,7 @@ def main(args: ABConfig):
             base = load(exported(args.base, Path(tmp)), args.checkpoint)
         new = load(ROOT, args.checkpoint)
         lat = new[3]  # the nodes, while its modules are the imported ones (type hints)
+        lat.config.keep_freed_memory()  # the allocator's policy, the same for both versions
         R = args.roots
         nodes = [(*lat.roots(R, 6), None)]
         if args.checkpoint:

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -116,7 +115,7 @@ def optimism(run: config.Run, slots, seeds, label: str, max_steps: int = 0) -> d
 
 
 def main(args: OptimismConfig) -> dict:
-    torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     run = config.load_run(args.checkpoint)
     for label in args.compare:
         if evaluate.clone_draws(label):

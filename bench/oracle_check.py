@@ -214,7 +214,7 @@ def action_sources(run, episodes, n: int, mean=None) -> dict:
 
 
 def main(args: OracleConfig) -> dict:
-    torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     run = config.load_run(args.checkpoint)
     cfg = run.cfg
     name = cfg.env

@@ -97,7 +97,7 @@ def rollout_q(name, batch, live, acts, actor, steps, gamma, seed):
 
 @torch.no_grad()
 def main(args: QCheckConfig) -> dict:
-    torch.set_num_threads(args.threads)
+    config.setup_process(args.threads)
     run = config.load_run(args.checkpoint)
     cfg, model = run.cfg, run.model
     name, L, gamma = cfg.env, cfg.macro_len, cfg.gamma

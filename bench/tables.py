@@ -38,7 +38,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -408,8 +407,7 @@ def table_name(cfg: TablesConfig) -> str:
 
 
 def main(cfg: TablesConfig) -> dict:
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    config.setup_process(cfg.threads)
     todo, rows = [], []
     plan = cells(cfg)
     for k, cell in enumerate(plan):

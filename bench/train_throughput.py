@@ -105,7 +105,11 @@ def main(args: ThroughputConfig):
     import config
     import train
 
-    torch.set_num_threads(args.threads)
+    if hasattr(config, "setup_process"):
+        config.setup_process(args.threads)
+    else:  # a commit from before config.keep_freed_memory: for a fair comparison run it with
+        # MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824 (glibc's switches)
+        torch.set_num_threads(args.threads)
     base = config.preset_config(args.preset, args.env)
     base.data_dir = str(Path(args.data_dir).resolve())
     episodes = config.load_episodes(base)

@@ -462,3 +462,35 @@ def test_video_renders_twin_episodes(tiny_data, tmp_path):
         "strip__force0.0.png",
         "strip__force5.0.png",
     ]
+
+
+FAULTS = """
+import resource, sys, torch
+sys.path.insert(0, {root!r})
+import config
+kept = {keep} and config.keep_freed_memory()
+faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+x, w = torch.randn(256, 128), torch.randn(512, 128)
+for i in range(6):  # a layer's activations (1-4 MB), freed and allocated again
+    before = faults()
+    for _ in range(5):
+        h = torch.nn.functional.linear(x.repeat(8, 1), w)
+        g = torch.nn.functional.gelu(h)
+        del h, g
+    print(kept, faults() - before)
+"""
+
+
+def test_kept_freed_memory_comes_back_without_page_faults():
+    """``config.keep_freed_memory``: freed activations are reused as they are, where glibc's
+    own policy hands them back to the OS and faults their pages in again the next time (a
+    fresh process each: the policy is process-wide)."""
+    root = str(Path(__file__).resolve().parents[1])
+    later = {}
+    for keep in (False, True):
+        out = subprocess.run([sys.executable, "-c", FAULTS.format(root=root, keep=keep)],
+                             capture_output=True, text=True, check=True).stdout.split()  # fmt: skip
+        if keep and out[0] == "False":
+            pytest.skip("not glibc: its allocator keeps its own policy")
+        later[keep] = sum(int(n) for n in out[5::2])  # the faults of rounds 2-6
+    assert later[False] > 2000 and later[True] < later[False] / 10, later
