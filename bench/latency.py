@@ -375,6 +375,8 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
               "threads": torch.get_num_threads(), "width": width, "compile": args.compile,
               "bf16": args.bf16, "same_decisions_as_eager": agree,
               "checkpoint": args.checkpoint}  # fmt: skip
+    if args.profile:  # (random roots of the run's model with --checkpoint)
+        result["profile"] = op_profile(model, cfg, 6)
     print(f"C=6, M=16, H=3, R=1, width {result['width']}: median {result['median_ms']:.1f} ms "
           f"(min {ms.min():.1f}) per decision over {args.repeats}; by call: "
           + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip

@@ -307,17 +307,20 @@ def test_latency_breakdown_times_every_planner_call():
 
 
 def test_latency_cell_at_a_small_width_keeps_every_other_size(tmp_path):
-    """``bench/latency.py --cell-only --width 8``: both models 8 wide, the rest as the cpu
-    preset (the same operators on small matrices); the cell's median and breakdown saved."""
+    """``bench/latency.py --cell-only --width 8 --profile``: both models 8 wide, the rest as the
+    cpu preset (the same operators on small matrices); the cell's median, breakdown and top
+    operators saved."""
     lat = bench("latency")
     m = lat.models(6, width=8)
     assert m.rq.cfg.width == m.rq.cfg.code_dim == m.prior.cfg.width == 8
     assert m.rq.cfg.n_layer == lat.models(6).rq.cfg.n_layer and m.rq.cfg.codebook_size == 512
-    res = lat.main(lat.LatencyConfig(repeats=2, out=str(tmp_path), width=8, cell_only=True))
+    res = lat.main(lat.LatencyConfig(repeats=2, out=str(tmp_path), width=8, cell_only=True,
+                                     profile=True))  # fmt: skip
     saved = json.loads((tmp_path / "latency_w8_cell.json").read_text())
     assert saved["width"] == 8 and saved["median_ms"] == res["median_ms"] >= saved["min_ms"] > 0
     assert len(saved["times_ms"]) == 2
     assert set(saved["breakdown_ms"]) >= {"node", "decode_candidates", "other"}
+    assert "aten::addmm" in {r["op"] for r in saved["profile"]}  # --profile: the cell's too
 
 
 def test_latency_compiled_planner_decides_as_the_eager_one():
