@@ -437,13 +437,11 @@ def keep_freed_memory() -> bool:
     number; the cost is that a process keeps its peak memory mapped. -> whether it applied
     (False off glibc, e.g. macOS or musl, which keep their own policy)."""
     try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
         return False
     M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(
-        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
-    )
+    return bool(mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(M_TRIM_THRESHOLD, 1 << 30))
 
 
 def setup_process(threads: int) -> None:
