@@ -402,7 +402,7 @@ class RQVAE(nn.Module):
         return self.enc_out(self.encoder(h)[0])
 
     def decode_z(
-        self, z_hat, pad, obs, past=None, start: int = 0, rows: int | None = None, branches=0
+        self, z_hat, pad, obs, past=None, start: int = 0, rows: int | None = None, branches: int = 0
     ):
         """Quantized ``(B, T', d)`` at chunk positions ``start .. start+T'-1``, pad ``(B, T')``,
         normalized current observation ``(B, obs_dim)``, and the cache ``past`` of positions
@@ -415,6 +415,9 @@ class RQVAE(nn.Module):
         h = torch.where(pad.unsqueeze(-1), self.pad, h)
         pos, own = self.dec_pos[start : start + h.shape[1]], None
         if branches:
+            if h.shape[1] != 1 + branches:
+                raise ValueError(f"{branches} branches need 1 + {branches} new tokens, not "
+                                 f"{h.shape[1]}")  # fmt: skip
             pos = self.dec_pos[[start] + [start + 1] * branches]
             own = torch.eye(1 + branches, dtype=torch.bool, device=h.device)
             own[:, 0] = True
@@ -513,7 +516,7 @@ class RQVAE(nn.Module):
 
     @torch.no_grad()
     def decode(
-        self, codes, pad, obs, past=None, start: int = 0, rows: int | None = None, branches=0
+        self, codes, pad, obs, past=None, start: int = 0, rows: int | None = None, branches: int = 0
     ):
         """Code stacks ``(N, T', D)`` at positions ``start ..``, pad ``(N, T')``, current
         observation in env units ``(N, obs_dim)``, optional cache of the positions before (of

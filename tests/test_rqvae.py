@@ -174,6 +174,8 @@ def test_planner_api_and_checkpoint_round_trip(sampler):
     side, _ = model.decode(torch.cat([codes[:, 3:4], alt], 1), nopad, obs_env, cache0, start=3,
                            branches=3)  # fmt: skip
     assert side.shape == (6, 4, x.shape[-1])
+    with pytest.raises(ValueError, match="3 branches need 1 \\+ 3 new tokens"):
+        model.decode(codes[:, 3:4], nopad[:, :1], obs_env, cache0, start=3, branches=3)
     for j in range(3):
         seq = torch.cat([codes[:, :4], alt[:, j : j + 1]], 1)
         one, _ = model.decode(seq, ch.pad, obs_env)
