@@ -14,8 +14,8 @@ per-decision difference is paired. At the C = 6, M = 16, H = 3 cell (``latency.p
 models, the same weights in both), or with ``--checkpoint`` a trained run at nodes of its
 validation episodes (``latency.run_roots``, built by the working tree's code) with its own
 planner settings; ``--roots R``: R nodes planned in one batched call, as the evaluation plans
-its running episodes. Prints and writes (``latency_ab[_<run>].json``) both medians, the paired
-difference +- its standard error and how often both chose the same stack.
+its running episodes. Prints and writes (``latency_ab[_<run>][_R<R>].json``) both medians,
+the paired difference +- its standard error and how often both chose the same stack.
 """
 
 import importlib
