@@ -34,6 +34,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import config  # noqa: E402
 import data  # noqa: E402
+import evaluate  # noqa: E402
 import mcts  # noqa: E402
 import prior  # noqa: E402
 import rqvae  # noqa: E402
@@ -382,7 +383,7 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
           + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))  # fmt: skip
     if args.compile:  # the eager planner's decisions, taken in turns with the compiled ones
         diff = ms - eager_ms
-        se = float(diff.std(ddof=1) / np.sqrt(len(diff)))
+        se = evaluate.standard_error(diff)
         result.update(eager_median_ms=float(np.median(eager_ms)),
                       eager_times_ms=eager_ms.tolist(), compiled_minus_eager_ms=float(diff.mean()),
                       compiled_minus_eager_se=se)  # fmt: skip
@@ -392,7 +393,7 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
         )
     if args.against:  # the other run's decisions, taken in turns with these
         diff = against_ms - ms
-        se = float(diff.std(ddof=1) / np.sqrt(len(diff)))
+        se = evaluate.standard_error(diff)
         result.update(against=args.against, against_median_ms=float(np.median(against_ms)),
                       against_times_ms=against_ms.tolist(), against_minus_ms=float(diff.mean()),
                       against_minus_se=se)  # fmt: skip

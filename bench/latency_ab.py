@@ -31,7 +31,8 @@ import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ("latency", "mcts", "prior", "rqvae", "data", "config", "envs", "collect", "synthetic")
+MODULES = ("latency", "mcts", "prior", "rqvae", "data", "config", "envs", "collect", "synthetic",
+           "evaluate")  # fmt: skip
 
 
 @dataclass
@@ -126,7 +127,7 @@ def main(args: ABConfig):
            "threads": args.threads, "base_median_ms": float(np.median(a)),
            "new_median_ms": float(np.median(b)), "base_min_ms": float(a.min()),
            "new_min_ms": float(b.min()), "new_minus_base_ms": float(d.mean()),
-           "new_minus_base_se": float(d.std(ddof=1) / np.sqrt(len(d))),
+           "new_minus_base_se": lat.evaluate.standard_error(d),
            "same_decisions": same / args.repeats, "base_ms": a.tolist(),
            "new_ms": b.tolist()}  # fmt: skip
     print(
