@@ -465,32 +465,38 @@ def test_video_renders_twin_episodes(tiny_data, tmp_path):
 
 
 FAULTS = """
-import resource, sys, torch
+import ctypes, resource, sys, torch
 sys.path.insert(0, {root!r})
 import config
-kept = {keep} and config.keep_freed_memory()
+try:  # first the opposite policy, fixed: every block above 128 KB mapped anew, unmapped freed
+    applied = bool(ctypes.CDLL("libc.so.6").mallopt(-3, 128 << 10))  # M_MMAP_THRESHOLD
+except (OSError, AttributeError):
+    applied = False
+if {keep}:
+    applied = applied and config.keep_freed_memory()
 faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-x, w = torch.randn(256, 128), torch.randn(512, 128)
-for i in range(6):  # a layer's activations (1-4 MB), freed and allocated again
+for i in range(4):  # a batch's activations: ten 4 MB blocks alive at once, freed, again
     before = faults()
-    for _ in range(5):
-        h = torch.nn.functional.linear(x.repeat(8, 1), w)
-        g = torch.nn.functional.gelu(h)
-        del h, g
-    print(kept, faults() - before)
+    xs = [torch.ones(1 << 20) for _ in range(10)]
+    del xs
+    print(applied, faults() - before)
 """
 
 
 def test_kept_freed_memory_comes_back_without_page_faults():
-    """``config.keep_freed_memory``: freed activations are reused as they are, where glibc's
-    own policy hands them back to the OS and faults their pages in again the next time (a
-    fresh process each: the policy is process-wide)."""
+    """``config.keep_freed_memory``: freed activations are reused as they are, without the
+    page faults of memory handed back to the OS (40 MB: 10240 pages a round). glibc's own
+    policy adapts to the process's history, so both processes start from the opposite policy
+    fixed (every block mapped anew), which faults every round unless the function replaces
+    it (a fresh process each: the policy is process-wide)."""
     root = str(Path(__file__).resolve().parents[1])
-    later = {}
+    rounds = {}
     for keep in (False, True):
         out = subprocess.run([sys.executable, "-c", FAULTS.format(root=root, keep=keep)],
                              capture_output=True, text=True, check=True).stdout.split()  # fmt: skip
-        if keep and out[0] == "False":
+        if out[0] == "False":
             pytest.skip("not glibc: its allocator keeps its own policy")
-        later[keep] = sum(int(n) for n in out[5::2])  # the faults of rounds 2-6
-    assert later[False] > 2000 and later[True] < later[False] / 10, later
+        rounds[keep] = [int(n) for n in out[1::2]]
+    assert min(rounds[False][1:]) > 9000, rounds  # the count sees memory handed back
+    # kept: rounds 3-4 reuse round 1's memory, at most a tenth of their 20480 pages faulted
+    assert sum(rounds[True][2:]) <= 2048, rounds
