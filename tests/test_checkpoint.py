@@ -17,8 +17,13 @@ import train
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "hopper-medium"
 
 
-def test_the_shipped_model_is_the_default_and_plans_a_decision(monkeypatch):
+def test_the_shipped_model_is_the_default_and_plans_a_decision(monkeypatch, capsys):
     run = config.load_run(SHIPPED)
+    printed = capsys.readouterr().out
+    assert "warning" not in printed, (
+        f"{SHIPPED}/config.json lacks settings added since it was exported ({printed.strip()}); "
+        "write it anew: config.save_config(config.load_config(path), path)"
+    )
     monkeypatch.setattr(config, "cpu_has_bf16", lambda: True)  # it was trained on one (AMX)
     default = train.parse(["--env", "hopper"])
     for k in train.MODEL_FIELDS:
