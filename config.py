@@ -302,7 +302,58 @@ def sync(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = Non
             f"--planner.n-completions {cfg.planner.n_completions} completes depth-1 stacks, "
             "which are all the same stack: use --planner.n-completions 1 or --rqvae.depth >= 2"
         )
+    check(cfg)
     return cfg
+
+
+def check(cfg: TrainConfig) -> None:
+    """One clear error for a setting out of range, before any data is built (``sync`` calls
+    it, and ``train.py --resume`` on the flags given on top of the run's)."""
+    top = "--{dashed} {value}"
+    data.check_settings(cfg, "", {
+        "data_size": (cfg.data_size >= 1, "at least 1"),
+        "seeds": (cfg.seeds >= 1, "at least 1"),
+        "macro_len": (cfg.macro_len >= 1, "at least 1"),
+        "context_len": (cfg.context_len >= 1, "at least 1"),
+        "gamma": (0 < cfg.gamma <= 1, "in (0, 1]"),
+        "val_frac": (0 < cfg.val_frac < 1, "a fraction in (0, 1)"),
+        "threads": (cfg.threads >= 0, ">= 0 (0: torch's default)"),
+        "log_every": (cfg.log_every >= 1, "at least 1"),
+        "val_every": (cfg.val_every >= 1, "at least 1"),
+        "ckpt_every": (cfg.ckpt_every >= 1, "at least 1"),
+        "stop_after": (cfg.stop_after >= 0, ">= 0 (0: never)"),
+    }, top)  # fmt: skip
+    for section in ("stage1", "stage2"):
+        s = getattr(cfg, section)
+        data.check_settings(s, section, {
+            "steps": (s.steps >= 1, "at least 1"),
+            "batch_size": (s.batch_size >= 1, "at least 1"),
+            "lr": (s.lr > 0, "> 0"),
+            "warmup": (s.warmup >= 0, ">= 0"),
+            "weight_decay": (s.weight_decay >= 0, ">= 0"),
+            "grad_clip": (s.grad_clip > 0, "> 0"),
+            "ema": (0 <= s.ema < 1, "in [0, 1) (0: the last weights)"),
+        })  # fmt: skip
+    check_eval(cfg.eval, cfg.macro_len)
+    rqvae.check_config(cfg.rqvae)
+    prior.check_config(cfg.prior)
+    mcts.check_config(cfg.planner)
+    if cfg.planner.act_depth > cfg.rqvae.depth:
+        raise ValueError(
+            f"--planner.act-depth {cfg.planner.act_depth}: the stacks have only "
+            f"{cfg.rqvae.depth} codes (--rqvae.depth); use 0 (the whole stack) to "
+            f"{cfg.rqvae.depth}"
+        )
+
+
+def check_eval(e: EvalSettings, macro_len: int) -> None:
+    """``check`` for the evaluation settings (train.py's and evaluate.py's)."""
+    data.check_settings(e, "eval", {
+        "episodes": (e.episodes >= 1, "at least 1"),
+        "max_steps": (e.max_steps >= 0, ">= 0 (0: the env's horizon)"),
+        "replan_every": (0 <= e.replan_every <= macro_len,
+                         f"0 (the whole macro-action) to L = {macro_len}"),
+    })  # fmt: skip
 
 
 # --------------------------------------------------------------------------- config.json

@@ -691,3 +691,23 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- settings
+
+FLAG = "--{section}.{dashed} {value}"
+"""How a stage setting reads on the command line (``check_settings``' default ``form``)."""
+
+
+def check_settings(cfg, section: str, rules: dict, form: str = FLAG) -> None:
+    """One clear error for the first setting of the config dataclass ``cfg`` whose rule
+    fails, before any data is built or any model trained. ``rules``: field name -> (holds,
+    what it must be). ``form`` names the setting as the user wrote it: ``FLAG``
+    (``--planner.tree-depth -1``) or e.g. ``"--compare {name}={value}"``."""
+    for name, (holds, need) in rules.items():
+        if not holds:
+            value = getattr(cfg, name)
+            value = "/".join(map(str, value)) if isinstance(value, tuple) else value
+            shown = form.format(section=section, name=name, dashed=name.replace("_", "-"),
+                                value=value)  # fmt: skip
+            raise ValueError(f"{shown}: must be {need}")

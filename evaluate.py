@@ -429,11 +429,16 @@ def apply_overrides(cfg: mcts.PlannerConfig, text: str) -> mcts.PlannerConfig:
             if value.lower() not in ("true", "false", "1", "0"):
                 raise ValueError(f"--compare {key}={value}: write {key}=true or {key}=false")
             changes[key] = value.lower() in ("true", "1")
-        elif kind is tuple:
-            changes[key] = tuple(float(v) for v in value.split("/"))
         else:
-            changes[key] = kind(value)
-    return dataclasses.replace(cfg, **changes)
+            try:
+                changes[key] = (tuple(float(v) for v in value.split("/")) if kind is tuple
+                                else kind(value))  # fmt: skip
+            except ValueError:
+                what = {tuple: "numbers a/b/...", int: "an integer", float: "a number"}[kind]
+                raise ValueError(f"--compare {key}={value}: {key} takes {what}") from None
+    out = dataclasses.replace(cfg, **changes)
+    mcts.check_config(out, "--compare {name}={value}")
+    return out
 
 
 def evaluate(
@@ -769,7 +774,10 @@ def cli(argv=None) -> EvalConfig:
     if known.checkpoint:
         saved = config.load_config(known.checkpoint)
         default.planner, default.eval = saved.planner, saved.eval
-    return tyro.cli(EvalConfig, default=default, args=argv)
+    cfg = tyro.cli(EvalConfig, default=default, args=argv)
+    mcts.check_config(cfg.planner)
+    config.check_eval(cfg.eval, cfg.planner.macro_len)
+    return cfg
 
 
 def main(cfg: EvalConfig) -> dict:

@@ -102,6 +102,31 @@ PLANNER_PRESETS = {
 }  # fmt: skip
 
 
+def check_config(cfg: PlannerConfig, form: str = data.FLAG) -> None:
+    """One clear error for a planner setting out of range (``data.check_settings``)."""
+    t, top = cfg.sample_temperature, cfg.sample_top
+    data.check_settings(cfg, "planner", {
+        "n_coarse": (cfg.n_coarse >= 1, "at least 1"),
+        "n_completions": (cfg.n_completions >= 1, "at least 1"),
+        "n_outcomes": (cfg.n_outcomes >= 1, "at least 1"),
+        "n_proposals": (cfg.n_proposals >= 1, "at least 1"),
+        "tree_depth": (cfg.tree_depth >= 0, ">= 0 (0: no search, the prior's greedy stack)"),
+        "keep_frac": (0 < cfg.keep_frac <= 1, "a fraction in (0, 1]"),
+        "iterations": (cfg.iterations >= 1, "at least 1"),
+        "c1": (cfg.c1 >= 0, ">= 0"),
+        "c2": (cfg.c2 > 0, "> 0"),
+        "puct_temperature": (cfg.puct_temperature > 0, "> 0"),
+        "sample_temperature": (len(t) >= 1 and min(t) >= 0, "one value >= 0 (0: the argmax) "
+                               "or one per depth"),
+        "sample_top": (len(top) >= 1 and min(top) > 0, "> 0: a fraction of the codes (< 1) or "
+                       "a count, one value or one per depth"),
+        "value": (cfg.value in VALUE_MODES, f"one of {', '.join(VALUE_MODES)}"),
+        "act_depth": (cfg.act_depth >= 0, ">= 0 (0: the whole stack)"),
+        "act_mean": (cfg.act_mean >= 0, ">= 0 (0: off)"),
+        "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: off)"),
+    }, form)  # fmt: skip
+
+
 class PlannerModel(Protocol):
     """What the planner calls. ``node`` takes decision nodes -- obs ``(P, obs_dim)`` (env
     units), ctx ``(P, c, D)`` long, pad ``(P, c)`` bool (left pads before the episode start)

@@ -115,6 +115,22 @@ PRIOR_PRESETS = {
 }
 
 
+def check_config(cfg: PriorConfig) -> None:
+    """One clear error for a setting out of range (``data.check_settings``)."""
+    w = cfg.depth_weights
+    data.check_settings(cfg, "prior", {
+        "n_head": (cfg.n_head >= 1, "at least 1"),
+        "width": (cfg.width >= 1 and cfg.width % cfg.n_head == 0,
+                  f"a multiple of --prior.n-head ({cfg.n_head})"),
+        "n_layer": (cfg.n_layer >= 1, "at least 1"),
+        "dropout": (0 <= cfg.dropout < 1, "in [0, 1)"),
+        "action_loss": (cfg.action_loss >= 0, ">= 0 (0: off)"),
+        "value_loss": (cfg.value_loss >= 0, ">= 0 (0: off)"),
+        "depth_weights": (len(w) in (0, 1, cfg.depth) and all(x >= 0 for x in w),
+                          f"empty, one weight or one per depth ({cfg.depth}), each >= 0"),
+    })  # fmt: skip
+
+
 def check_compatible(prior_cfg: PriorConfig, rqvae_cfg) -> None:
     """The prior models the RQ-VAE's codes: K, D, c and the observation size must agree."""
     for field in ("codebook_size", "depth", "context_len", "obs_dim"):

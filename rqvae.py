@@ -30,7 +30,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
-from data import TokenLayout, mask_returns
+from data import TokenLayout, check_settings, mask_returns
 
 # NOTE: the token layout (and its return masking) has one home, data.py; that module
 # imports only numpy/torch at the top, so this model stage stays free of env libraries.
@@ -89,6 +89,26 @@ RQVAE_PRESETS = {
     "cpu": dict(width=128, code_dim=128, n_layer=2, n_head=4, dropout=0.0, codebook_size=512),
     "tiny": dict(width=32, code_dim=16, n_layer=1, n_head=2, dropout=0.0, codebook_size=32),
 }
+
+
+def check_config(cfg: RQVAEConfig) -> None:
+    """One clear error for a setting out of range (``data.check_settings``)."""
+    check_settings(cfg, "rqvae", {
+        "n_head": (cfg.n_head >= 1, "at least 1"),
+        "width": (cfg.width >= 1 and cfg.width % cfg.n_head == 0,
+                  f"a multiple of --rqvae.n-head ({cfg.n_head})"),
+        "code_dim": (cfg.code_dim >= 1, "at least 1"),
+        "n_layer": (cfg.n_layer >= 1, "at least 1"),
+        "dropout": (0 <= cfg.dropout < 1, "in [0, 1)"),
+        "codebook_size": (cfg.codebook_size >= 2, "at least 2"),
+        "depth": (cfg.depth >= 1, "at least 1"),
+        "ema_decay": (0 < cfg.ema_decay < 1, "in (0, 1)"),
+        "laplace_eps": (cfg.laplace_eps > 0, "> 0"),
+        "dead_threshold": (cfg.dead_threshold >= 0, ">= 0"),
+        "beta_ps": (cfg.beta_ps >= 0, ">= 0"),
+        "alpha_tail": (cfg.alpha_tail >= 0, ">= 0"),
+        "alpha_ctx": (cfg.alpha_ctx >= 0, ">= 0"),
+    })  # fmt: skip
 
 
 # --------------------------------------------------------------------------- pure functions

@@ -525,6 +525,7 @@ def resume_config(argv) -> TrainConfig:
     cfg.resume, cfg.seeds = run, 1
     if not any(a.startswith("--stop-after") for a in argv):
         cfg.stop_after = 0  # a resumed run trains to the end unless told otherwise
+    config.check(cfg)
     return cfg
 
 

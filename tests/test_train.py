@@ -14,6 +14,7 @@ import collect
 import config
 import data
 import evaluate
+import mcts
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,6 +111,8 @@ def test_resume_continues_a_killed_run(tiny_data, tmp_path, monkeypatch):
             torch.testing.assert_close(v, ref[w]["model"][k])
     with pytest.raises(ValueError, match="other rqvae"):
         train.parse(["--resume", str(cut), "--rqvae.depth", "2"])
+    with pytest.raises(ValueError, match="^--eval.episodes 0: must be at least 1"):
+        train.parse(["--resume", str(cut), "--eval.episodes", "0"])  # checked like a new run
 
 
 def test_polyak_average_is_the_warmed_up_moving_average():
@@ -240,6 +243,36 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path, capsys):
     assert "--rqvae.codebook-size" in shown and "--macro-len" in shown
     for flag in config.DERIVED:  # ... and --help does not list them
         assert f"--{flag} " not in shown, flag
+
+
+@pytest.mark.parametrize("flag, value, says", [
+    ("--planner.tree-depth", "-1", "must be >= 0"),
+    ("--planner.keep-frac", "1.5", "a fraction in (0, 1]"),
+    ("--planner.sample-top", "0", "> 0"),
+    ("--planner.value", "best", "one of full, gl-only"),
+    ("--planner.act-depth", "2", "only 1 codes"),
+    ("--rqvae.width", "130", "a multiple of --rqvae.n-head (4)"),
+    ("--prior.depth-weights", "1 2", "one per depth (1)"),
+    ("--stage2.steps", "0", "at least 1"),
+    ("--gamma", "0", "in (0, 1]"),
+    ("--eval.replan-every", "4", "0 (the whole macro-action) to L = 3"),
+])  # fmt: skip
+def test_a_setting_out_of_range_is_one_clear_error_before_any_data(flag, value, says):
+    with pytest.raises(ValueError) as e:
+        train.parse(["--env", "hopper", flag, *value.split()])  # no data is built to get here
+    assert str(e.value).startswith(f"{flag} ") and says in str(e.value), str(e.value)
+
+
+def test_evaluate_checks_its_planner_settings():
+    shipped = str(ROOT / "checkpoints" / "hopper-medium")
+    with pytest.raises(ValueError, match=r"^--planner.n-outcomes 0: must be at least 1"):
+        evaluate.cli(["--checkpoint", shipped, "--planner.n-outcomes", "0"])
+    base = mcts.PlannerConfig()
+    with pytest.raises(ValueError, match=r"^--compare keep_frac=0.0: must be a fraction"):
+        evaluate.apply_overrides(base, "keep_frac=0")
+    with pytest.raises(ValueError, match=r"^--compare tree_depth=x: tree_depth takes an integer"):
+        evaluate.apply_overrides(base, "tree_depth=x")
+    assert evaluate.apply_overrides(base, "tree_depth=0").tree_depth == 0
 
 
 def test_a_run_folder_with_a_broken_config_is_one_clear_error(tiny_data, tmp_path):
