@@ -337,13 +337,24 @@ def check(cfg: TrainConfig) -> None:
     check_eval(cfg.eval, cfg.macro_len)
     rqvae.check_config(cfg.rqvae)
     prior.check_config(cfg.prior)
-    mcts.check_config(cfg.planner)
-    if cfg.planner.act_depth > cfg.rqvae.depth:
+    check_planner(cfg.planner, cfg.rqvae.depth)
+
+
+def check_planner(p: mcts.PlannerConfig, depth: int) -> None:
+    """``mcts.check_config`` and what needs the stacks' depth D (train.py's and evaluate.py's
+    ``--planner.*``)."""
+    mcts.check_config(p)
+    if p.act_depth > depth:
         raise ValueError(
-            f"--planner.act-depth {cfg.planner.act_depth}: the stacks have only "
-            f"{cfg.rqvae.depth} codes (--rqvae.depth); use 0 (the whole stack) to "
-            f"{cfg.rqvae.depth}"
+            f"--planner.act-depth {p.act_depth}: the stacks have only {depth} codes "
+            f"(--rqvae.depth); use 0 (the whole stack) to {depth}"
         )
+    for name in ("sample_temperature", "sample_top"):
+        if len(getattr(p, name)) not in (1, depth):
+            raise ValueError(
+                f"--planner.{name.replace('_', '-')} {' '.join(map(str, getattr(p, name)))}: "
+                f"give one value or one per depth (D = {depth})"
+            )
 
 
 def check_eval(e: EvalSettings, macro_len: int) -> None:

@@ -770,13 +770,14 @@ def cli(argv=None) -> EvalConfig:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--checkpoint", default="")
     known, _ = pre.parse_known_args(argv)
-    default = EvalConfig(checkpoint=known.checkpoint)
+    default, depth = EvalConfig(checkpoint=known.checkpoint), None
     if known.checkpoint:
         saved = config.load_config(known.checkpoint)
-        default.planner, default.eval = saved.planner, saved.eval
+        default.planner, default.eval, depth = saved.planner, saved.eval, saved.rqvae.depth
     cfg = tyro.cli(EvalConfig, default=default, args=argv)
-    mcts.check_config(cfg.planner)
-    config.check_eval(cfg.eval, cfg.planner.macro_len)
+    if depth is not None:  # (without --checkpoint main says to pass one)
+        config.check_planner(cfg.planner, depth)
+        config.check_eval(cfg.eval, cfg.planner.macro_len)
     return cfg
 
 

@@ -251,6 +251,7 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path, capsys):
     ("--planner.sample-top", "0", "> 0"),
     ("--planner.value", "best", "one of full, gl-only"),
     ("--planner.act-depth", "2", "only 1 codes"),
+    ("--planner.sample-top", "0.2 0.1", "one value or one per depth (D = 1)"),
     ("--rqvae.width", "130", "a multiple of --rqvae.n-head (4)"),
     ("--prior.depth-weights", "1 2", "one per depth (1)"),
     ("--stage2.steps", "0", "at least 1"),
@@ -267,6 +268,8 @@ def test_evaluate_checks_its_planner_settings():
     shipped = str(ROOT / "checkpoints" / "hopper-medium")
     with pytest.raises(ValueError, match=r"^--planner.n-outcomes 0: must be at least 1"):
         evaluate.cli(["--checkpoint", shipped, "--planner.n-outcomes", "0"])
+    with pytest.raises(ValueError, match=r"^--planner.sample-temperature 1.0 0.5: give one value"):
+        evaluate.cli(["--checkpoint", shipped, "--planner.sample-temperature", "1", "0.5"])
     base = mcts.PlannerConfig()
     with pytest.raises(ValueError, match=r"^--compare keep_frac=0.0: must be a fraction"):
         evaluate.apply_overrides(base, "keep_frac=0")
