@@ -380,11 +380,11 @@ ADDED = {"TrainConfig": {"bf16": False}}
 made with where it is not today's default (they trained in fp32)."""
 
 
-def from_dict(cls, d, where: str):
+def from_dict(cls, d, where: str, warn: bool = True):
     """A dataclass from its ``asdict`` (JSON lists back to tuples, sections recursively).
     A missing section or an unknown field is one clear error naming ``where``; a missing
     plain setting (one added to the code since the file was written) takes its default,
-    with a warning."""
+    with a warning (``warn``)."""
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected a section of settings, found {type(d).__name__}")
     hints = typing.get_type_hints(cls)
@@ -404,14 +404,14 @@ def from_dict(cls, d, where: str):
             f"{where}: {what}. It was written by another version of train.py; "
             "retrain with this one (or add the settings by hand)"
         )
-    if missing:
+    if missing and warn:
         defaults = {f.name: f.default for f in dataclasses.fields(cls) if f.name in missing}
         print(f"warning: {where} has no {', '.join(missing)}; using the defaults {defaults}")
     kw = {}
     for k, v in d.items():
         t = hints[k]
         if dataclasses.is_dataclass(t):
-            kw[k] = from_dict(t, v, f"{where} [{k}]")
+            kw[k] = from_dict(t, v, f"{where} [{k}]", warn)
         elif typing.get_origin(t) is tuple:
             kw[k] = tuple(v)
         else:
@@ -423,7 +423,9 @@ def save_config(cfg: TrainConfig, run: Path) -> None:
     data.atomic_write_text(Path(run) / "config.json", json.dumps(asdict(cfg), indent=1))
 
 
-def load_config(run: str | Path) -> TrainConfig:
+def load_config(run: str | Path, warn: bool = True) -> TrainConfig:
+    """A run's ``config.json`` (``warn``: print the settings it lacks, which take their
+    defaults; off where many runs are only scanned for a match)."""
     path = Path(run) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {run} a run directory of train.py?")
@@ -431,7 +433,7 @@ def load_config(run: str | Path) -> TrainConfig:
         d = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path} is not valid JSON ({e}); is it truncated?") from None
-    return from_dict(TrainConfig, d, str(path))
+    return from_dict(TrainConfig, d, str(path), warn)
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -175,7 +175,7 @@ def find_runs(want: config.TrainConfig, run_dir: str) -> tuple[Path | None, Path
     found = sorted(Path(run_dir).glob("*/config.json"), key=lambda p: p.stat().st_mtime)
     for run in reversed([p.parent for p in found]):
         try:  # the config first: only a matching run's checkpoint is opened
-            if model_key(config.load_config(run)) != key:
+            if model_key(config.load_config(run, warn=False)) != key:
                 continue
         except (ValueError, FileNotFoundError):
             continue
@@ -418,8 +418,8 @@ def main(cfg: TablesConfig) -> dict:
             continue
         rows += rows_of(cfg, cell, evaluate_cell(cfg, cell, runs))
     if todo and not rows:
-        raise ValueError("no run of this table is on disk; train them (drop --no-train) or "
-                         "run:\n  " + "\n  ".join(todo))  # fmt: skip
+        raise ValueError("no cell of this table has all its runs on disk; train them (drop "
+                         "--no-train) or run:\n  " + "\n  ".join(todo))  # fmt: skip
     name = table_name(cfg)
     out = Path(cfg.out or Path(cfg.run_dir) / "tables")
     out.mkdir(parents=True, exist_ok=True)

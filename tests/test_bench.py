@@ -212,11 +212,18 @@ def test_tables_finish_an_interrupted_run_instead_of_starting_anew(
     broken.mkdir()
     (broken / "config.json").write_text("{not json")
     (broken / "rqvae.pt").write_bytes(b"")
+    old = tmp_path / "hopper__old"  # a run of an older version, lacking a setting added since
+    old.mkdir()
+    saved = json.loads((run / "config.json").read_text())
+    del saved["planner"]["prior_weight"]
+    (old / "config.json").write_text(json.dumps(saved))
+    capsys.readouterr()
     with pytest.raises(ValueError, match=f"python train.py --resume {run}"):
         t.main(t.TablesConfig("noise", **kw, train=False))
+    assert "warning" not in capsys.readouterr().out  # runs are scanned quietly
     t.main(cfg)
     assert f"resuming: python train.py --resume {run}" in capsys.readouterr().out
-    assert sorted(tmp_path.glob("hopper__*")) == sorted([run, broken])  # the same run, finished
+    assert sorted(tmp_path.glob("hopper__*")) == sorted([run, broken, old])  # the same run, done
     config.load_stage(run / "prior.pt", finished=True)
 
 
