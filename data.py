@@ -703,11 +703,13 @@ def check_settings(cfg, section: str, rules: dict, form: str = FLAG) -> None:
     """One clear error for the first setting of the config dataclass ``cfg`` whose rule
     fails, before any data is built or any model trained. ``rules``: field name -> (holds,
     what it must be). ``form`` names the setting as the user wrote it: ``FLAG``
-    (``--planner.tree-depth -1``) or e.g. ``"--compare {name}={value}"``."""
+    (``--planner.tree-depth -1``; a tuple as separate values, ``--prior.depth-weights 1.0
+    2.0``) or e.g. ``"--compare {name}={value}"`` (a tuple as ``a/b``, its notation there)."""
+    sep = "/" if "{name}=" in form else " "
     for name, (holds, need) in rules.items():
         if not holds:
             value = getattr(cfg, name)
-            value = "/".join(map(str, value)) if isinstance(value, tuple) else value
+            value = sep.join(map(str, value)) if isinstance(value, tuple) else value
             shown = form.format(section=section, name=name, dashed=name.replace("_", "-"),
                                 value=value)  # fmt: skip
             raise ValueError(f"{shown}: must be {need}")

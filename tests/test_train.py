@@ -254,6 +254,7 @@ def test_bad_input_is_one_clear_error(tiny_data, tmp_path, capsys):
     ("--planner.sample-top", "0.2 0.1", "one value or one per depth (D = 1)"),
     ("--rqvae.width", "130", "a multiple of --rqvae.n-head (4)"),
     ("--prior.depth-weights", "1 2", "one per depth (1)"),
+    ("--prior.depth-weights", "1 -2", "--prior.depth-weights 1.0 -2.0: must be"),  # CLI notation
     ("--stage2.steps", "0", "at least 1"),
     ("--gamma", "0", "in (0, 1]"),
     ("--eval.replan-every", "4", "0 (the whole macro-action) to L = 3"),
@@ -273,6 +274,8 @@ def test_evaluate_checks_its_planner_settings():
     base = mcts.PlannerConfig()
     with pytest.raises(ValueError, match=r"^--compare keep_frac=0.0: must be a fraction"):
         evaluate.apply_overrides(base, "keep_frac=0")
+    with pytest.raises(ValueError, match=r"^--compare sample_top=0.0/0.1: must be > 0"):
+        evaluate.apply_overrides(base, "sample_top=0/0.1")  # its a/b notation
     with pytest.raises(ValueError, match=r"^--compare tree_depth=x: tree_depth takes an integer"):
         evaluate.apply_overrides(base, "tree_depth=x")
     assert evaluate.apply_overrides(base, "tree_depth=0").tree_depth == 0
