@@ -123,6 +123,40 @@ def test_optimism_sets_the_executed_stacks_decoded_return_against_the_paid_one(t
         op.main(op.OptimismConfig(str(tiny_run), compare=("bc",)))
 
 
+def test_root_check_sets_the_executed_root_child_against_the_greedy_stack(tiny_run):
+    """``bench/root_check.py``: the greedy stack is what H = 0 plays from the same context; an
+    executed child equal to it was kept and sits 0 nats below it; ``distinct`` counts the
+    kept root children."""
+    rc = bench("root_check")
+    run = config.load_run(tiny_run)
+    pcfg = dataclasses.replace(run.cfg.planner, tree_depth=2, root_greedy=True)
+    rows = []
+
+    def check(live, t, d):
+        gens = evaluate.planner_generators(live, stream=23)
+        st = rc.root_stats(run, d, pcfg, gens)
+        h0 = mcts.plan(run.model, d.obs, d.codes, d.pad, dataclasses.replace(pcfg, tree_depth=0),
+                       gens, d.seen).stack.numpy()  # fmt: skip
+        kids = d.plan.tree.children(np.zeros(len(live), dtype=np.int64))
+        ok = d.plan.tree.valid[np.arange(len(live))[:, None], kids]
+        same = (d.plan.stack.numpy() == h0).all(1)
+        rows.append((st, ok.sum(1), same))
+
+    evaluate.run_episodes(run, [0.0, 5.0], [0, 1], pcfg, 9, on_decision=check)
+    st, n, same = (np.concatenate(x) for x in zip(*rows))
+    j = {f: i for i, f in enumerate(rc.FIELDS)}
+    np.testing.assert_array_equal(st[:, j["distinct"]], n)
+    np.testing.assert_array_equal(st[:, j["chosen_greedy"]], same)
+    assert (st[:, j["greedy_kept"]] >= st[:, j["chosen_greedy"]]).all()
+    np.testing.assert_allclose(st[same, j["nats_below"]], 0.0, atol=1e-5)
+    assert np.isfinite(st).all()
+    res = rc.main(rc.RootCheckConfig(str(tiny_run), episodes=1, heldout=False))
+    assert res["default"]["decisions"] > 0 and 0 <= res["default"]["chosen_greedy"] <= 1
+    assert (tiny_run / "eval/root_check/default/seed2/root_check.md").is_file()
+    with pytest.raises(ValueError, match="H = 0"):
+        rc.main(rc.RootCheckConfig(str(tiny_run), compare=("tree_depth=0",)))
+
+
 def test_q_check_scores_the_executed_choice(tiny_run, tmp_path):
     q = bench("q_check")
     out = q.main(q.QCheckConfig(str(tiny_run), episodes=3, pause_at=(3, 6), horizon=4,
