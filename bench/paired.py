@@ -56,6 +56,9 @@ class PairedConfig:
     """The ``--eval.masked`` results of the runs."""
     out: str = ""
     """Also write the table as JSON here."""
+    regimes: tuple[float, ...] = ()
+    """Only the episodes of these force regimes (e.g. ``0 2.5 5``, the training regimes of a
+    ``--eval.heldout`` evaluation; default: all its episodes)."""
     runs: tuple[str, ...] = ()
     """Run folders (e.g. training seeds): ``a`` / ``b`` are then settings of each, paired
     within each run, then averaged over the runs (at least two)."""
@@ -68,9 +71,11 @@ def split_column(spec: str) -> tuple[str, str]:
     return run, label
 
 
-def column(run: str, label: str, compare, seed: int, masked: bool) -> tuple[np.ndarray, dict]:
+def column(
+    run: str, label: str, compare, seed: int, masked: bool, regimes=()
+) -> tuple[np.ndarray, dict]:
     """Normalized scores ``(n,)`` of setting ``label`` of ``run`` on episode set ``seed``
-    and the key of those episodes."""
+    (those of the force ``regimes`` only, when given) and the key of those episodes."""
     settings = EvalSettings(seed=seed, masked=masked)
     path = evaluate.compare_dir(run, settings, compare) / "results.json"
     if not path.exists():
@@ -84,6 +89,12 @@ def column(run: str, label: str, compare, seed: int, masked: bool) -> tuple[np.n
         raise ValueError(f"{path} has no setting {label!r} (it has {list(res['settings'])})")
     rec = res["settings"][label]
     scores = envs.normalized_score(res["env"], np.asarray(rec["returns"], dtype=np.float64))
+    if regimes:
+        slots = np.asarray(res["slots"], dtype=np.float64)
+        if missing := sorted(set(regimes) - set(slots.tolist())):
+            raise ValueError(f"{path} has no episodes of regimes {missing} (it has "
+                             f"{sorted(set(slots.tolist()))})")  # fmt: skip
+        scores = scores[np.isin(slots, regimes)]
     return scores, rec.get("episodes_key", res["episodes_key"])
 
 
@@ -92,8 +103,8 @@ def paired_table(cfg: PairedConfig) -> dict:
     (run_a, lab_a), (run_b, lab_b) = split_column(cfg.a), split_column(cfg.b)
     rows, cols = {}, ([], [])
     for s in cfg.sets:
-        x, key_x = column(run_a, lab_a, cfg.compare, s, cfg.masked)
-        y, key_y = column(run_b, lab_b, cfg.compare_b or cfg.compare, s, cfg.masked)
+        x, key_x = column(run_a, lab_a, cfg.compare, s, cfg.masked, cfg.regimes)
+        y, key_y = column(run_b, lab_b, cfg.compare_b or cfg.compare, s, cfg.masked, cfg.regimes)
         if key_x != key_y:
             raise ValueError(
                 f"set {s}: {cfg.a} and {cfg.b} were evaluated on different episodes "
@@ -103,7 +114,7 @@ def paired_table(cfg: PairedConfig) -> dict:
         cols[0].append(x), cols[1].append(y)
     rows["pooled"] = summary(np.concatenate(cols[0]), np.concatenate(cols[1]))
     return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),
-            "rows": rows}  # fmt: skip
+            "regimes": list(cfg.regimes), "rows": rows}  # fmt: skip
 
 
 def over_runs(cfg: PairedConfig) -> dict:
@@ -120,7 +131,7 @@ def over_runs(cfg: PairedConfig) -> dict:
     # the runs' means as the samples (a run's mean difference is its a mean - its b mean)
     rows["over runs"] = summary(*(np.array([r[k] for r in rows.values()]) for k in ("a", "b")))
     return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),
-            "runs": list(cfg.runs), "rows": rows}  # fmt: skip
+            "regimes": list(cfg.regimes), "runs": list(cfg.runs), "rows": rows}  # fmt: skip
 
 
 def summary(x: np.ndarray, y: np.ndarray) -> dict:

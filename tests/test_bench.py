@@ -460,7 +460,7 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
         for s in (0, 2):
             ret = {k: rng.normal(1000, 300, 5).tolist() for k in compare}
             key = {"seeds": evaluate.episode_seeds(s, 5)}
-            res = {"env": "hopper", "episodes_key": key,
+            res = {"env": "hopper", "episodes_key": key, "slots": [0.0, 0.0, 0.0, 5.0, 5.0],
                    "settings": {k: {"returns": v} for k, v in ret.items()}}  # fmt: skip
             out = evaluate.compare_dir(tmp_path / run, config.EvalSettings(seed=s), compare)
             out.mkdir(parents=True)
@@ -476,6 +476,11 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     np.testing.assert_allclose(rows["pooled"]["diff_se"], d.std(ddof=1) / np.sqrt(10))
     np.testing.assert_allclose(rows["set 2"]["diff"], d[5:].mean())
     assert "pooled (10)" in capsys.readouterr().out
+    five = paired.main(dataclasses.replace(cfg, regimes=(5.0,)))["rows"]  # the regime-5 episodes
+    assert five["pooled"]["n"] == 4
+    np.testing.assert_allclose(five["set 2"]["diff"], d[8:].mean())
+    with pytest.raises(ValueError, match=r"no episodes of regimes \[7.5\]"):
+        paired.main(dataclasses.replace(cfg, regimes=(7.5,)))
     for s in (0, 2):  # b's column from another results folder (--compare-b)
         src = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=s), compare)
         dst = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=s), ("bc=3",))
