@@ -83,9 +83,10 @@ class PlannerConfig:
     prior_weight: float = 0.0
     """beta: add ``beta * (l - max l)`` to each candidate's G^(L) and score, l the prior's
     log-probability of the stack and the max over the node's candidates (0 = the paper's
-    score). A stack's G^(L) is what its code remembers of its chunk; where the observation
-    hides what this episode pays, beta > 0 discounts the stacks the prior, reading the
-    context, finds unlikely here (DESIGN.md "Score and backup")."""
+    score; the MuJoCo ``cpu`` preset uses 1). A sampled candidate's value is a noisy estimate,
+    and the best of many noisy estimates is an optimistic one: beta > 0 makes a stack the
+    prior finds unlikely under this node's context prove more return for each nat it lies
+    below the node's likeliest candidate (DESIGN.md "Score and backup")."""
 
 
 VALUE_MODES = ("full", "gl-only", "blind", "context")
@@ -94,9 +95,13 @@ PLANNER_PRESETS = {
     "paper": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
                   keep_frac=0.5, iterations=100, puct_temperature=2.0),
     "paper-adroit": dict(n_coarse=16, n_completions=4, n_outcomes=4, n_proposals=4,
-                         tree_depth=3, keep_frac=0.1, iterations=100, puct_temperature=1.0),
+                         tree_depth=3, keep_frac=0.1, iterations=100, puct_temperature=1.0,
+                         prior_weight=0.0),
+    # NOTE(deviation): the MuJoCo cpu planner adds the prior penalty (beta = 1 per nat) to the
+    # paper's score: chosen on a validation episode set over five training seeds, it narrows
+    # the search's spread across them (docs/results.md "The prior penalty ...")
     "cpu": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
-                keep_frac=0.5, iterations=100, puct_temperature=2.0),
+                keep_frac=0.5, iterations=100, puct_temperature=2.0, prior_weight=1.0),
     "tiny": dict(n_coarse=4, n_completions=1, n_outcomes=2, n_proposals=2, tree_depth=2,
                  keep_frac=0.5, iterations=10),
 }  # fmt: skip
@@ -123,7 +128,7 @@ def check_config(cfg: PlannerConfig, form: str = data.FLAG) -> None:
         "value": (cfg.value in VALUE_MODES, f"one of {', '.join(VALUE_MODES)}"),
         "act_depth": (cfg.act_depth >= 0, ">= 0 (0: the whole stack)"),
         "act_mean": (cfg.act_mean >= 0, ">= 0 (0: off)"),
-        "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: off)"),
+        "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: the paper's score)"),
     }, form)  # fmt: skip
 
 
@@ -355,8 +360,8 @@ def expand_level(
     ok = first_occurrence(stacks) & parent_ok.reshape(P, 1).to(dev)  # duplicates merged
     own_GL = GL  # a child's context holds its own stack's G^(L), whatever value=blind does
     if cfg.prior_weight:
-        # NOTE(deviation): not in the paper (off by default): a KL-style penalty on stacks the
-        # prior finds unlikely under this node's context, in env units per nat
+        # NOTE(deviation): not in the paper (on in the MuJoCo cpu preset): a KL-style penalty on
+        # stacks the prior finds unlikely under this node's context, in env units per nat
         bonus = cfg.prior_weight * prior_penalty(logit)
         score, GL = score + bonus, GL + bonus
     if cfg.value == "blind":  # a candidate's (G^(L), score) pair goes to a random sibling

@@ -113,6 +113,9 @@ def test_adroit_presets_plan_over_distinct_completions(preset, dataset):
         if preset == "paper"
         else (hopper.prior.width, hopper.prior.n_layer) == (128, 2)
     )
+    # the paper's score on Adroit and with the paper preset; the prior penalty on MuJoCo cpu
+    assert cfg.planner.prior_weight == 0.0
+    assert hopper.planner.prior_weight == (1.0 if preset == "cpu" else 0.0)
     # J = 4 completions of distinct depth-1 codes: 64 root candidates, kappa keeps 7 of them
     assert collect_keep(cfg) == 7
     with pytest.raises(ValueError, match="all the same stack"):

@@ -31,6 +31,10 @@ def test_the_shipped_model_is_the_default_and_plans_a_decision(monkeypatch, caps
             f"{SHIPPED} was trained with another {k} than the default's; retrain and export it "
             "(checkpoints/README.md)"
         )
+    assert run.cfg.planner == default.planner, (
+        f"{SHIPPED}/config.json plans with other settings than the default's; write the "
+        "default planner into it"
+    )
     L = run.cfg.macro_len
     batch = envs.EnvBatch("hopper", [2.5])
     hist = evaluate.History.start(batch, [0], 12, L)
