@@ -59,6 +59,11 @@ class PairedConfig:
     regimes: tuple[float, ...] = ()
     """Only the episodes of these force regimes (e.g. ``0 2.5 5``, the training regimes of a
     ``--eval.heldout`` evaluation; default: all its episodes)."""
+    plot: str = ""
+    """With ``--runs``: also plot each run's paired difference ± SE and the mean over runs
+    here (.png), beside those of the tables in ``--plot-with``."""
+    plot_with: tuple[str, ...] = ()
+    """Earlier ``--runs`` tables (JSON written by ``--out``) drawn in the same plot."""
     runs: tuple[str, ...] = ()
     """Run folders (e.g. training seeds): ``a`` / ``b`` are then settings of each, paired
     within each run, then averaged over the runs (at least two)."""
@@ -150,12 +155,47 @@ def markdown(table: dict) -> str:
     return "\n".join(lines)
 
 
+def plot_runs(tables: list[dict], out) -> None:
+    """Each ``--runs`` table's per-run paired difference (± SE over its episodes) and its mean
+    over runs (± SE over runs), one series per table, the runs side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [k for k in tables[0]["rows"] if k != "over runs"] + ["over runs"]
+    fig, ax = plt.subplots(figsize=(1.2 * len(names) + 2, 3.6))
+    width = 0.8 / len(tables)
+    for i, t in enumerate(tables):
+        rows = [t["rows"][n] for n in names]
+        x = np.arange(len(names)) + (i - (len(tables) - 1) / 2) * width
+        ax.errorbar(x, [r["diff"] for r in rows], [r["diff_se"] for r in rows], fmt="o",
+                    capsize=3, label=f"{t['a']} − {t['b']}")  # fmt: skip
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xticks(np.arange(len(names)), [n.split("__")[-2] if "__" in n else n for n in names])
+    ax.set_xlabel("run (training seed)")
+    ax.set_ylabel("paired difference (normalized score)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(out).with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(out)
+
+
 def main(cfg: PairedConfig) -> dict:
+    if cfg.plot and not cfg.runs:
+        raise ValueError("--plot draws a --runs table: give the run folders with --runs")
     table = over_runs(cfg) if cfg.runs else paired_table(cfg)
     print(markdown(table))
     if cfg.out:
         Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
         data.atomic_write_text(cfg.out, json.dumps(table, indent=1))
+    if cfg.plot:
+        others = [json.loads(Path(f).read_text()) for f in cfg.plot_with]
+        plot_runs([*others, table], cfg.plot)
+        print(f"wrote {cfg.plot}")
     return table
 
 

@@ -512,6 +512,14 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     np.testing.assert_allclose(many["over runs"]["diff"], means.mean())
     np.testing.assert_allclose(many["over runs"]["diff_se"], means.std(ddof=1) / np.sqrt(2))
     assert "over runs (2)" in capsys.readouterr().out
+    saved, png = tmp_path / "first.json", tmp_path / "plot" / "runs.png"
+    paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare, sets=(0, 2),
+                                    runs=both, out=str(saved)))  # fmt: skip
+    paired.main(paired.PairedConfig(a="bc", b="tree_depth=3", compare=compare, sets=(0, 2),
+                                    runs=both, plot=str(png), plot_with=(str(saved),)))  # fmt: skip
+    assert png.is_file() and png.stat().st_size > 0
+    with pytest.raises(ValueError, match="--plot draws a --runs table"):
+        paired.main(dataclasses.replace(cfg, plot=str(png)))
     with pytest.raises(ValueError, match="settings of each"):
         paired.main(paired.PairedConfig(a=cfg.a, b="bc", runs=(str(tmp_path / "a"),) * 2))
 
