@@ -276,6 +276,12 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     return score, GL, G_next, obs_next
 
 
+def greedy_candidate(model, node, P: int, D: int, device):
+    """The prior's greedy stack (what H = 0 plays, ``model.greedy``) as one candidate per node:
+    ``(P, 1, D)`` and its untempered log-prob ``(P, 1)`` (``sample`` at temperature 0)."""
+    return model.sample(node, 1, 1, torch.zeros(P, 1, D, device=device), 0.0, 1)
+
+
 def prior_penalty(logit: torch.Tensor) -> torch.Tensor:
     """``l - max l`` over each node's candidates ``(P, S)`` -> ``(P, S)``, <= 0: how many nats
     less likely than the node's likeliest candidate each stack is under the prior."""
@@ -349,7 +355,7 @@ def expand_level(
     stacks, logit = model.sample(node, n_coarse, n_complete, u, xi, rho)  # (P', S, D), (P', S)
     if greedy_first:
         # NOTE(deviation): root_greedy is not in the paper (off by default)
-        g, g_logit = model.sample(node, 1, 1, torch.zeros(len(u), 1, D, device=dev), 0.0, 1)
+        g, g_logit = greedy_candidate(model, node, len(u), D, dev)
         stacks, logit = torch.cat([g, stacks[:, 1:]], 1), torch.cat([g_logit, logit[:, 1:]], 1)
     # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
     u = rows_of(uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev), live)

@@ -75,7 +75,7 @@ def root_stats(run: config.Run, decision, cfg: mcts.PlannerConfig, generators) -
     at = (stacks == chosen[:, None]).all(-1) & ok  # (R, S): the executed child
     node = m.node(decision.obs, decision.codes, decision.pad, decision.seen)
     D = chosen.shape[1]
-    g, g_logit = m.sample(node, 1, 1, torch.zeros(R, 1, D), 0.0, 1)  # (R, 1, D), (R, 1)
+    g, g_logit = mcts.greedy_candidate(m, node, R, D, decision.obs.device)  # (R, 1, D), (R, 1)
     u = mcts.uniforms(generators, (1, cfg.n_outcomes, D))  # (R, 1, N, D)
     g_score = mcts.score_candidates(m, node, g, u, cfg)[0][:, 0].cpu().numpy()
     g = g[:, 0].cpu().numpy()
