@@ -74,9 +74,9 @@ def root_stats(run: config.Run, decision, cfg: mcts.PlannerConfig, generators) -
     chosen = decision.plan.stack.cpu().numpy()  # (R, D)
     at = (stacks == chosen[:, None]).all(-1) & ok  # (R, S): the executed child
     node = m.node(decision.obs, decision.codes, decision.pad, decision.seen)
-    D = chosen.shape[1]
-    g, g_logit = mcts.greedy_candidate(m, node, R, D, decision.obs.device)  # (R, 1, D), (R, 1)
-    u = mcts.uniforms(generators, (1, cfg.n_outcomes, D))  # (R, 1, N, D)
+    D, dev = chosen.shape[1], decision.obs.device
+    g, g_logit = mcts.greedy_candidate(m, node, R, D, dev)  # (R, 1, D), (R, 1)
+    u = mcts.uniforms(generators, (1, cfg.n_outcomes, D)).to(dev)  # (R, 1, N, D)
     g_score = mcts.score_candidates(m, node, g, u, cfg)[0][:, 0].cpu().numpy()
     g = g[:, 0].cpu().numpy()
     is_g = (stacks == g[:, None]).all(-1) & ok
