@@ -65,6 +65,10 @@ class RQVAEConfig:
     beta_ps: float = 1.0
     alpha_tail: float = 1.0
     alpha_ctx: float = 0.1
+    return_weight: float = 1.0
+    """Weight of each return field (G, G^(L)) in a token's squared error, against 1 for each
+    observation and action feature (1 = the paper's plain mean over the features). The
+    planner scores candidates by these two decoded fields alone (Sec. 3.3)."""
 
     @property
     def layout(self) -> TokenLayout:
@@ -108,6 +112,7 @@ def check_config(cfg: RQVAEConfig) -> None:
         "beta_ps": (cfg.beta_ps >= 0, ">= 0"),
         "alpha_tail": (cfg.alpha_tail >= 0, ">= 0"),
         "alpha_ctx": (cfg.alpha_ctx >= 0, ">= 0"),
+        "return_weight": (cfg.return_weight >= 0, ">= 0 (1: the paper's plain mean)"),
     })  # fmt: skip
 
 
@@ -154,10 +159,15 @@ def token_weights(valid: torch.Tensor, alpha_tail: float, alpha_ctx: float) -> t
     return w * valid
 
 
-def rqvae_loss(x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_ps=1.0):
+def rqvae_loss(
+    x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_ps=1.0, return_weight=1.0
+):
     """The Sec. 3.1 loss. x_hat, x ``(B, T, F)``; valid ``(B, T)``; z ``(B, T, d)``;
     partial ``(D, B, T, d)``. Squared errors are averaged over features and over the real
-    tokens of the batch, so the numbers do not depend on the batch size.
+    tokens of the batch, so the numbers do not depend on the batch size; ``return_weight``
+    counts each of the two return fields (G, G^(L), the token's first two features) that
+    many times in the sum over features (still divided by F, so the other fields' gradients
+    are the plain mean's).
 
     -> (total, dict of parts): ``recon`` (weighted) and ``commit`` (``field_errors`` has
     the per-field MSE).
@@ -166,7 +176,11 @@ def rqvae_loss(x_hat, x, valid, z, partial, alpha_tail=1.0, alpha_ctx=0.1, beta_
     x_hat, z = x_hat.float(), z.float()  # the loss in fp32, also under bf16 autocast
     err = (x_hat - x).pow(2)  # (B, T, F)
     w = token_weights(valid, alpha_tail, alpha_ctx)
-    recon = (w * err.mean(-1)).sum() / n
+    per_token = err.mean(-1)
+    if return_weight != 1.0:  # NOTE(deviation): off (1) by default; DESIGN.md "Options"
+        returns = err[..., TokenLayout.G] + err[..., TokenLayout.GL]
+        per_token = per_token + (return_weight - 1.0) * returns / err.shape[-1]
+    recon = (w * per_token).sum() / n
     commit = ((z.unsqueeze(0) - partial.detach()).pow(2).mean(-1) * valid).sum(-1).sum(-1)
     commit = commit.sum() / (n * partial.shape[0])
     total = recon + beta_ps * commit
@@ -468,9 +482,8 @@ class RQVAE(nn.Module):
         codes, partial, residuals = residual_quantize(z, self.codebook, cfg.depth)
         z_q = straight_through(z, partial[-1])
         x_hat, _ = self.decode_z(z_q, pad, self.current_obs(tokens))
-        loss, logs = rqvae_loss(
-            x_hat, tokens, valid, z, partial, cfg.alpha_tail, cfg.alpha_ctx, cfg.beta_ps
-        )
+        loss, logs = rqvae_loss(x_hat, tokens, valid, z, partial, cfg.alpha_tail, cfg.alpha_ctx,
+                                cfg.beta_ps, cfg.return_weight)  # fmt: skip
         return loss, logs, codes, residuals, x_hat.detach()
 
     @torch.no_grad()

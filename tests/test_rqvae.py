@@ -110,6 +110,27 @@ def test_loss_weights_hit_exactly_the_intended_tokens():
     assert w[0].tolist() == pytest.approx([0.1, 0.1, 0.1, 1.0, 1.0])
 
 
+
+def test_return_weight_scales_only_the_return_fields():
+    B, T, Fd = 2, 4, 6  # features: G, G^(L), then four others
+    x, valid = torch.zeros(B, T, Fd), torch.ones(B, T, dtype=torch.bool)
+    z, partial = torch.zeros(B, T, 4), torch.zeros(1, B, T, 4)
+    x_hat = torch.randn(B, T, Fd, generator=torch.Generator().manual_seed(0))
+    loss = lambda xh, rw: rqvae.rqvae_loss(xh, x, valid, z, partial, return_weight=rw)[0]
+    assert loss(x_hat, 1.0).item() == pytest.approx(
+        (rqvae.token_weights(valid, 1.0, 0.1) * x_hat.pow(2).mean(-1)).sum().item() / (B * T)
+    )
+    grads = {}
+    for rw in (1.0, 5.0):
+        xh = x_hat.clone().requires_grad_()
+        loss(xh, rw).backward()
+        grads[rw] = xh.grad
+    assert torch.allclose(grads[5.0][..., :2], 5 * grads[1.0][..., :2])
+    assert torch.equal(grads[5.0][..., 2:], grads[1.0][..., 2:])  # the other fields as before
+    no_returns = x_hat.clone()
+    no_returns[..., :2] = 0
+    assert loss(no_returns, 5.0).item() == pytest.approx(loss(no_returns, 1.0).item())
+
 def train(sampler, depth, steps=150, seed=0):
     torch.manual_seed(seed)
     model = rqvae.RQVAE(tiny_cfg(depth=depth, codebook_size=16))
