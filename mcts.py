@@ -80,6 +80,12 @@ class PlannerConfig:
     root_greedy: bool = False
     """Put the prior's greedy stack (what H = 0 plays) among the root's candidates, in place
     of the first sample, so that the search always weighs it (it is kept if it scores)."""
+    leaf_value: str = "outcomes"
+    """How the last level's candidates (the leaves) are scored: ``outcomes`` (the paper's,
+    as every level: ``G^(L) + gamma^L G(next)`` over N sampled outcomes) | ``current`` (the
+    return-to-go G the decoder reads from the candidate's own token, ``G = G^(L) + gamma^L
+    G(next)`` in expectation under the data's behaviour; no outcomes are sampled or decoded
+    there, about half a decision's arithmetic at H = 3). Only with ``value`` full or blind."""
     prior_weight: float = 0.0
     """beta: add ``beta * (l - max l)`` to each candidate's G^(L) and score, l the prior's
     log-probability of the stack and the max over the node's candidates (0 = the paper's
@@ -90,6 +96,7 @@ class PlannerConfig:
 
 
 VALUE_MODES = ("full", "gl-only", "blind", "context")
+LEAF_VALUES = ("outcomes", "current")
 
 PLANNER_PRESETS = {
     "paper": dict(n_coarse=16, n_completions=1, n_outcomes=4, n_proposals=4, tree_depth=3,
@@ -129,7 +136,12 @@ def check_config(cfg: PlannerConfig, form: str = data.FLAG) -> None:
         "act_depth": (cfg.act_depth >= 0, ">= 0 (0: the whole stack)"),
         "act_mean": (cfg.act_mean >= 0, ">= 0 (0: off)"),
         "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: the paper's score)"),
+        "leaf_value": (cfg.leaf_value in LEAF_VALUES, f"one of {', '.join(LEAF_VALUES)}"),
     }, form)  # fmt: skip
+    if cfg.leaf_value == "current" and cfg.value not in ("full", "blind"):
+        raise ValueError(f"planner.leaf_value current scores the leaves by their decoded G, "
+                         f"which planner.value {cfg.value} does not use: use value full or "
+                         f"blind, or leaf_value outcomes")  # fmt: skip
 
 
 class PlannerModel(Protocol):
@@ -168,6 +180,10 @@ class PlannerModel(Protocol):
         over the node's cached context). ``source="context"`` (``value=context`` only):
         (G^(L), G) ``(P, S)`` each as the value, predicted from the node's context and the
         candidate's actions, not what its code remembers."""
+
+    def current_values(self, node, stacks):
+        """(G^(L), G) ``(P, S)`` each of candidate stacks ``(P, S, D)`` as the current token,
+        without outcomes (``leaf_value=current``)."""
 
     def macro_action(self, node, stack):
         """Decoded macro-action ``(P, L, act_dim)`` of stacks ``(P, d)``, d <= D (``(P, S,
@@ -328,6 +344,7 @@ def expand_level(
     greedy_first: bool = False,
     seen=None,
     node=None,
+    leaf: bool = False,
 ):
     """Propose, score and keep children for every node of one level of all R trees.
 
@@ -335,7 +352,8 @@ def expand_level(
     seen ``(R, W, c, S)`` the contexts' [G^(L), o, r_1..r_L, o_2..o_L] or None.
     Each stage is one model call over all ``P = R * W`` nodes (``shuffle_generators``: one
     per root, for ``value=blind`` only; ``greedy_first``: the greedy stack replaces each
-    node's first sample, ``root_greedy``). Returns per kept child slot
+    node's first sample, ``root_greedy``; ``leaf``: the tree's last level, scored as
+    ``cfg.leaf_value`` says). Returns per kept child slot
     ``(R, W * K)``: stack, logit, GL, score, valid (one host copy), and on the device the
     children's obs, ctx, pad, seen.
     """
@@ -359,7 +377,14 @@ def expand_level(
         stacks, logit = torch.cat([g, stacks[:, 1:]], 1), torch.cat([g_logit, logit[:, 1:]], 1)
     # 2.-4. G^(L), N outcomes per candidate from the prior, decoded, and the score
     u = rows_of(uniforms(generators, (W, S, No, D)).reshape(P, S, No, D).to(dev), live)
-    score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
+    if leaf and cfg.leaf_value == "current":
+        # NOTE(deviation): the paper scores every level with sampled outcomes; a leaf's
+        # decoded return-to-go is the same quantity in expectation (the uniforms are still
+        # drawn, so the next decision's streams are the paper's planner's)
+        GL, score = model.current_values(node, stacks)
+        obs_next = rows_of(obs_, live)[:, None, None].expand(-1, S, 1, -1)  # leaves: unused
+    else:
+        score, GL, _, obs_next = score_candidates(model, node, stacks, u, cfg)
     stacks, logit, score, GL, obs_next = (
         all_rows(x, live, P) for x in (stacks, logit, score, GL, obs_next)
     )  # (P, ...): zeros at the dead nodes, whose slots are all invalid
@@ -451,7 +476,8 @@ def build_tree(
         M, J = (cfg.n_coarse, cfg.n_completions) if h == 1 else (cfg.n_proposals, 1)
         greedy = h == 1 and cfg.root_greedy
         at = root if h == 1 else None
-        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, sn, at)
+        lv = expand_level(model, cfg, o, cx, pd, ok, M, J, generators, shuffle, greedy, sn, at,
+                          leaf=h == cfg.tree_depth)  # fmt: skip
         levels.append(lv)
         o, cx, pd, sn = lv["obs"], lv["ctx"], lv["pad"], lv["seen"]
         ok = torch.from_numpy(lv["valid"])

@@ -685,6 +685,15 @@ class LatentModel:
         h = node["h"].unsqueeze(1).expand(P, S, -1)
         return self.prior.context_value(h, acts), G, obs
 
+    @torch.inference_mode()
+    def current_values(self, node, stacks):
+        """(G^(L), G) ``(P, S)`` the decoder reads from candidate stacks ``(P, S, D)`` as the
+        current token, no outcomes (planner ``leaf_value=current``); like
+        ``decode_candidates``, the decoded macro-actions stay in the node."""
+        f = self._decode(node, stacks.unsqueeze(2))
+        node["decoded"] = (stacks, f["actions"][:, :, :1])
+        return f["GL"][:, :, 0], f["G"][:, :, 0]
+
     def current_return(self, node, stacks, source: str = "code"):
         """``decode_candidates``' value of stacks ``(P, S, D)`` alone (no outcomes)."""
         return self.decode_candidates(node, stacks, stacks[:, :, None][:, :, :0], source)[0]

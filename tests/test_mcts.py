@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -44,6 +46,10 @@ class Fake:
         obs = node["obs"][:, None, None] + stacks.float().unsqueeze(2)  # remembers the path
         value = v if source == "code" else (-v, -2 * v)
         return value, G, obs.expand(*outcomes.shape[:3], -1)
+
+    def current_values(self, node, stacks):  # G: its own value, and 10 per code below 5
+        v = self._v(stacks[..., 0])
+        return v, v + 10.0 * (stacks[..., 0] % 5 == 0).float()
 
     def macro_action(self, node, stack):
         return stack.float().unsqueeze(-1).expand(-1, 3, 2)
@@ -305,6 +311,14 @@ def test_real_models_plan_without_shape_errors():
     assert out.visits.sum(1).tolist() == [c.iterations] * R
     greedy = mcts.plan(model, obs, ctx, pad, mcts.PlannerConfig(tree_depth=0), gens(range(R)))
     assert greedy.stack.shape == (R, 2)
+    for h in (1, 2):  # the decoder's G of the leaves' own tokens (at h = 1 the root's too)
+        leaf = mcts.plan(model, obs, ctx, pad, dataclasses.replace(
+            c, leaf_value="current", tree_depth=h), gens(range(R)))  # fmt: skip
+        assert leaf.actions.shape == (R, 3, 2) and leaf.visits.sum(1).tolist() == [c.iterations] * R
+    node, stacks = model.node(obs, ctx, pad), ctx[:, :3]  # any stacks as candidates
+    GL, G = model.current_values(node, stacks)
+    current = model.decode_current(node, stacks)
+    assert torch.allclose(GL, current["GL"]) and torch.allclose(G, current["G"])
 
 
 def test_minmax_spans_the_valid_edges():
@@ -387,6 +401,29 @@ def test_value_context_scores_with_the_models_context_return():
         worst_kept = read.GL[r, on(read)[r]].min()
         assert (-model._v(model.calls[0][r, :, 0]).numpy() >= worst_kept - 1e-6).sum() == len(k)
     assert not np.array_equal(code.stack[:, 1:], read.stack[:, 1:])
+
+
+def test_leaf_value_current_scores_only_the_last_level_by_its_decoded_return():
+    model = Fake(np.random.default_rng(6).normal(size=997), next_scale=1.0)
+    counted, outcomes = [], model.sample_outcomes
+    model.sample_outcomes = lambda node, s, *a: counted.append(s.shape) or outcomes(node, s, *a)
+    obs, ctx, pad = roots(2)
+    paper = mcts.build_tree(model, obs, ctx, pad, cfg(), gens([0, 1]))
+    n_paper = len(counted)
+    leaf = mcts.build_tree(model, obs, ctx, pad, cfg(leaf_value="current"), gens([0, 1]))
+    assert n_paper == 3 and len(counted) == n_paper + 2  # no outcomes at the last level
+    assert torch.equal(model.calls[0], model.calls[3])  # the same root candidates
+    above = paper.level < 3
+    for key in ("stack", "score", "GL", "valid"):  # the levels above the leaves: the paper's
+        np.testing.assert_array_equal(getattr(paper, key)[:, above], getattr(leaf, key)[:, above])
+    on = leaf.valid & (leaf.level == 3)
+    k = torch.from_numpy(leaf.stack[on][:, 0])
+    _, G = model.current_values(None, k[:, None])
+    np.testing.assert_allclose(leaf.score[on], G.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(leaf.GL[on], model._v(k).numpy(), rtol=1e-6)
+    assert (leaf.score[on] != leaf.GL[on]).any()  # G, not G^(L): the leaves keep by it
+    with pytest.raises(ValueError, match="leaf_value current"):
+        mcts.check_config(cfg(leaf_value="current", value="gl-only"))
 
 
 def test_compare_reads_booleans():
