@@ -3,6 +3,7 @@
     python bench/latency.py [--repeats 5] [--out bench/results] [--profile]
     python bench/latency.py --cell-only --repeats 30 --threads 1 [--width 16] [--compile [--bf16]]
     python bench/latency.py --cell-only --repeats 60 --threads 1 --checkpoint runs/<run>
+    python bench/latency.py --cell-only --repeats 60 --threads 1 --setting leaf_value=current
 
 Randomly initialized real models on the ``cpu`` preset (Hopper sizes), the paper's search
 (N 4, B 4, kappa 50 %, 100 iterations). Measures seconds per decision against context length
@@ -277,6 +278,10 @@ class LatencyConfig:
     against: str = ""
     """With ``--checkpoint``: another trained run (e.g. a narrower model) deciding in turns with
     it, each at its own validation nodes: both medians and the paired difference."""
+    setting: str = ""
+    """With ``--cell-only``: a planner setting in ``evaluate.py --compare`` form (e.g.
+    ``leaf_value=current``) timed in turns with the cell's own planner, at the same nodes:
+    both medians and the paired difference."""
 
 
 def main(args: LatencyConfig):
@@ -288,13 +293,21 @@ def main(args: LatencyConfig):
         raise SystemExit("--checkpoint times the C = 6, M = 16, H = 3 cell only: add --cell-only")
     if args.against and (not args.checkpoint or args.compile):
         raise SystemExit("--against times a second run beside --checkpoint's (not --compile)")
+    if args.setting and (not args.cell_only or args.compile or args.against):
+        raise SystemExit("--setting times a planner setting in the cell (--cell-only), "
+                         "without --compile or --against")  # fmt: skip
+    base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
+    try:  # a misspelt --setting fails here, before anything runs
+        mcts.check_config(evaluate.apply_overrides(base, args.setting or "tree_depth=3"))
+    except ValueError as e:
+        raise SystemExit(f"--setting: {e}") from None
     config.setup_process(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
     name = "latency" + (f"_w{args.width}" if args.width else "")
     name += f"_{Path(args.checkpoint).name}" if args.checkpoint else ""
     name += f"_vs_{Path(args.against).name}" if args.against else ""
+    name += f"_{args.setting.replace('=', '').replace(',', '_')}" if args.setting else ""
     if args.compile:
         name += "_compiled" + ("_bf16" if args.bf16 else "")
     if args.cell_only:
@@ -363,6 +376,11 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
               f"eager planner in {100 * agree:.0f} % of 20 decisions")  # fmt: skip
         times = single_decisions([model, eager], cfg, 6, args.repeats, nodes)
         ms, eager_ms = (np.array(t) * 1000 for t in times)
+    elif args.setting:
+        nodes = nodes or [(*roots(1, 6), None)]
+        own = [(cfg, nodes), (evaluate.apply_overrides(cfg, args.setting), nodes)]
+        times = single_decisions([model, model], cfg, 6, args.repeats, own=own)
+        ms, setting_ms = (np.array(t) * 1000 for t in times)
     elif args.against:
         other = config.load_run(args.against)
         own = [(cfg, nodes), (other.cfg.planner, run_roots(other, args.repeats))]
@@ -400,6 +418,15 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
         print(f"{args.against}, in turns with it: median {np.median(against_ms):.1f} ms (min "
               f"{against_ms.min():.1f}); it - {args.checkpoint}: {diff.mean():+.1f} +- {se:.1f} "
               "ms per decision")  # fmt: skip
+    if args.setting:  # the same nodes planned with the setting, in turns with the plain cell
+        diff = setting_ms - ms
+        se = evaluate.standard_error(diff)
+        result.update(setting=args.setting, setting_median_ms=float(np.median(setting_ms)),
+                      setting_times_ms=setting_ms.tolist(), setting_minus_ms=float(diff.mean()),
+                      setting_minus_se=se)  # fmt: skip
+        print(f"{args.setting}, in turns with it: median {np.median(setting_ms):.1f} ms (min "
+              f"{setting_ms.min():.1f}); it - the cell's planner: {diff.mean():+.1f} +- "
+              f"{se:.1f} ms per decision")  # fmt: skip
     path.write_text(json.dumps(result, indent=1))
     return result
 

@@ -364,6 +364,24 @@ def test_latency_cell_at_a_small_width_keeps_every_other_size(tmp_path):
     assert "aten::addmm" in {r["op"] for r in saved["profile"]}  # --profile: the cell's too
 
 
+def test_latency_cell_times_a_planner_setting_in_turns(tmp_path):
+    """``bench/latency.py --cell-only --setting leaf_value=current``: the cell's planner and the
+    setting's, in turns at the same nodes, saved under the setting's name."""
+    lat = bench("latency")
+    res = lat.main(lat.LatencyConfig(repeats=2, out=str(tmp_path), width=8, cell_only=True,
+                                     setting="leaf_value=current"))  # fmt: skip
+    saved = json.loads((tmp_path / "latency_w8_leaf_valuecurrent_cell.json").read_text())
+    assert saved["setting"] == "leaf_value=current" and len(saved["setting_times_ms"]) == 2
+    assert saved["setting_minus_ms"] == pytest.approx(
+        np.mean(np.array(saved["setting_times_ms"]) - np.array(saved["times_ms"]))
+    )
+    assert res["setting_median_ms"] > 0
+    with pytest.raises(SystemExit, match="leaf_value=foo"):
+        lat.main(lat.LatencyConfig(cell_only=True, width=8, setting="leaf_value=foo"))
+    with pytest.raises(SystemExit, match="--setting"):
+        lat.main(lat.LatencyConfig(setting="leaf_value=current"))
+
+
 def test_latency_compiled_planner_decides_as_the_eager_one():
     """``bench/latency.py --compile``: the planner's queries as ``torch.compile`` graphs
     (traced here with ``aot_eager``, no C++ compile) take the planner's inference tensors and
