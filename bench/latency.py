@@ -367,7 +367,7 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
         nodes = run_roots(run, args.repeats)
         c, M, H = run.cfg.context_len, cfg.n_coarse, cfg.tree_depth
         print(f"{args.checkpoint}: C = {c}, M = {M}, H = {H}, {args.repeats} validation nodes")
-    width, agree, t0 = model.rq.cfg.width, None, time.perf_counter()
+    width, agree, t0, turns = model.rq.cfg.width, None, time.perf_counter(), None
     if args.compile:  # fixed shapes: every slot runs (Compiled), in both planners alike
         mcts.live_rows = lambda ok, device: None
         model, eager = Compiled(model, args.bf16), model
@@ -380,12 +380,14 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
         nodes = nodes or [(*roots(1, 6), None)]
         own = [(cfg, nodes), (evaluate.apply_overrides(cfg, args.setting), nodes)]
         times = single_decisions([model, model], cfg, 6, args.repeats, own=own)
-        ms, setting_ms = (np.array(t) * 1000 for t in times)
+        ms, other = (np.array(t) * 1000 for t in times)
+        turns = ("setting", args.setting, "the cell's planner", other)
     elif args.against:
         other = config.load_run(args.against)
         own = [(cfg, nodes), (other.cfg.planner, run_roots(other, args.repeats))]
         times = single_decisions([model, other.model], cfg, 6, args.repeats, own=own)
-        ms, against_ms = (np.array(t) * 1000 for t in times)
+        ms, other = (np.array(t) * 1000 for t in times)
+        turns = ("against", args.against, args.checkpoint, other)
     else:
         ms = np.array(single_decisions([model], cfg, 6, args.repeats, nodes)[0]) * 1000
     parts = breakdown(model, cfg, 6, args.repeats, nodes)
@@ -409,24 +411,16 @@ def cell(args: LatencyConfig, base: mcts.PlannerConfig, path: Path) -> dict:
             f"eager, in turns with it: median {np.median(eager_ms):.1f} ms; compiled - eager "
             f"{diff.mean():+.1f} +- {se:.1f} ms per decision"
         )
-    if args.against:  # the other run's decisions, taken in turns with these
-        diff = against_ms - ms
+    if turns:  # --against's run or --setting's planner, its decisions in turns with these
+        key, name, these, other = turns
+        diff = other - ms
         se = evaluate.standard_error(diff)
-        result.update(against=args.against, against_median_ms=float(np.median(against_ms)),
-                      against_times_ms=against_ms.tolist(), against_minus_ms=float(diff.mean()),
-                      against_minus_se=se)  # fmt: skip
-        print(f"{args.against}, in turns with it: median {np.median(against_ms):.1f} ms (min "
-              f"{against_ms.min():.1f}); it - {args.checkpoint}: {diff.mean():+.1f} +- {se:.1f} "
-              "ms per decision")  # fmt: skip
-    if args.setting:  # the same nodes planned with the setting, in turns with the plain cell
-        diff = setting_ms - ms
-        se = evaluate.standard_error(diff)
-        result.update(setting=args.setting, setting_median_ms=float(np.median(setting_ms)),
-                      setting_times_ms=setting_ms.tolist(), setting_minus_ms=float(diff.mean()),
-                      setting_minus_se=se)  # fmt: skip
-        print(f"{args.setting}, in turns with it: median {np.median(setting_ms):.1f} ms (min "
-              f"{setting_ms.min():.1f}); it - the cell's planner: {diff.mean():+.1f} +- "
-              f"{se:.1f} ms per decision")  # fmt: skip
+        result.update({key: name, f"{key}_median_ms": float(np.median(other)),
+                       f"{key}_times_ms": other.tolist(), f"{key}_minus_ms": float(diff.mean()),
+                       f"{key}_minus_se": se})  # fmt: skip
+        print(f"{name}, in turns with it: median {np.median(other):.1f} ms (min "
+              f"{other.min():.1f}); it - {these}: {diff.mean():+.1f} +- {se:.1f} ms per "
+              "decision")  # fmt: skip
     path.write_text(json.dumps(result, indent=1))
     return result
 

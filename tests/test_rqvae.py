@@ -110,7 +110,6 @@ def test_loss_weights_hit_exactly_the_intended_tokens():
     assert w[0].tolist() == pytest.approx([0.1, 0.1, 0.1, 1.0, 1.0])
 
 
-
 def test_return_weight_scales_only_the_return_fields():
     B, T, Fd = 2, 4, 6  # features: G, G^(L), then four others
     x, valid = torch.zeros(B, T, Fd), torch.ones(B, T, dtype=torch.bool)
@@ -130,6 +129,7 @@ def test_return_weight_scales_only_the_return_fields():
     no_returns = x_hat.clone()
     no_returns[..., :2] = 0
     assert loss(no_returns, 5.0).item() == pytest.approx(loss(no_returns, 1.0).item())
+
 
 def train(sampler, depth, steps=150, seed=0):
     torch.manual_seed(seed)
