@@ -22,7 +22,7 @@ def test_the_shipped_model_is_the_default_and_plans_a_decision(monkeypatch, caps
     printed = capsys.readouterr().out
     assert "warning" not in printed, (
         f"{SHIPPED}/config.json lacks settings added since it was exported ({printed.strip()}); "
-        "write it anew: config.save_config(config.load_config(path), path)"
+        "write it anew: config.save_config(config.load_config(run), run), run = that folder"
     )
     monkeypatch.setattr(config, "cpu_has_bf16", lambda: True)  # it was trained on one (AMX)
     default = train.parse(["--env", "hopper"])
