@@ -85,7 +85,8 @@ class PlannerConfig:
     as every level: ``G^(L) + gamma^L G(next)`` over N sampled outcomes) | ``current`` (the
     return-to-go G the decoder reads from the candidate's own token, ``G = G^(L) + gamma^L
     G(next)`` in expectation under the data's behaviour; no outcomes are sampled or decoded
-    there, about half a decision's arithmetic at H = 3). Only with ``value`` full or blind."""
+    there: 489 instead of 775 MFLOP a decision at C = 6, M = 16, H = 3). Only with ``value``
+    full or blind."""
     prior_weight: float = 0.0
     """beta: add ``beta * (l - max l)`` to each candidate's G^(L) and score, l the prior's
     log-probability of the stack and the max over the node's candidates (0 = the paper's
