@@ -137,12 +137,11 @@ def check_config(cfg: PlannerConfig, form: str = data.FLAG) -> None:
         "act_depth": (cfg.act_depth >= 0, ">= 0 (0: the whole stack)"),
         "act_mean": (cfg.act_mean >= 0, ">= 0 (0: off)"),
         "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: the paper's score)"),
-        "leaf_value": (cfg.leaf_value in LEAF_VALUES, f"one of {', '.join(LEAF_VALUES)}"),
+        "leaf_value": (cfg.leaf_value in LEAF_VALUES and (cfg.leaf_value == "outcomes"
+                                                          or cfg.value in ("full", "blind")),
+                       f"one of {', '.join(LEAF_VALUES)} (leaf_value current scores by the "
+                       "decoded G: only with value full or blind)"),
     }, form)  # fmt: skip
-    if cfg.leaf_value == "current" and cfg.value not in ("full", "blind"):
-        raise ValueError(f"planner.leaf_value current scores the leaves by their decoded G, "
-                         f"which planner.value {cfg.value} does not use: use value full or "
-                         f"blind, or leaf_value outcomes")  # fmt: skip
 
 
 class PlannerModel(Protocol):

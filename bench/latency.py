@@ -297,10 +297,11 @@ def main(args: LatencyConfig):
         raise SystemExit("--setting times a planner setting in the cell (--cell-only), "
                          "without --compile or --against")  # fmt: skip
     base = mcts.PlannerConfig(**mcts.PLANNER_PRESETS["paper"])
-    try:  # a misspelt --setting fails here, before anything runs
-        mcts.check_config(evaluate.apply_overrides(base, args.setting or "tree_depth=3"))
-    except ValueError as e:
-        raise SystemExit(f"--setting: {e}") from None
+    if args.setting:  # a misspelt one fails here, before anything runs (apply_overrides checks)
+        try:
+            evaluate.apply_overrides(base, args.setting)
+        except ValueError as e:
+            raise SystemExit(f"--setting: {e}") from None
     config.setup_process(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
