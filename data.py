@@ -23,6 +23,7 @@ Shapes: ``B`` batch, ``T = c + 2`` tokens per chunk, ``F`` token features, ``L``
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import shutil
@@ -691,6 +692,15 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_report(stem: str | Path, result: dict, text: str, quiet: bool = False) -> None:
+    """A result as ``<stem>.json`` (the numbers) and ``<stem>.md`` (its table), both atomic."""
+    stem = Path(stem)
+    atomic_write_text(stem.with_name(stem.name + ".json"), json.dumps(result, indent=1))
+    atomic_write_text(stem.with_name(stem.name + ".md"), text.rstrip("\n") + "\n")
+    if not quiet:
+        print(f"wrote {stem}.json, {stem.name}.md")
 
 
 # --------------------------------------------------------------------------- settings

@@ -724,8 +724,7 @@ def markdown(results: dict) -> str:
 
 
 def write_results(results: dict, out: Path) -> None:
-    data.atomic_write_text(out / "results.json", json.dumps(results, indent=1))
-    data.atomic_write_text(out / "results.md", markdown(results) + "\n")
+    data.write_report(out / "results", results, markdown(results), quiet=True)
     plot(results, out / "results.png")
     print(markdown(results))
     print(f"wrote {out}/results.json, results.md, results.png")

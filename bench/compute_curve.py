@@ -19,7 +19,6 @@ compare them within one machine and session, as with every timing here.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,8 +171,7 @@ def main(cc: CurveConfig) -> list[dict]:
     out = Path(cc.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"compute-{cfgs[0].env}-{cfgs[0].dataset}"
-    data.atomic_write_text(stem.with_suffix(".json"), json.dumps(points, indent=1))
-    data.atomic_write_text(stem.with_suffix(".md"), markdown(points))
+    data.write_report(stem, points, markdown(points), quiet=True)
     plot(points, stem.with_suffix(".png"))
     print(markdown(points))
     print(f"wrote {stem}.json, .md, .png")

@@ -28,7 +28,6 @@ Writes ``<run>/eval/probe[/before<N>]/probe.{json,md}``.
 """
 
 import dataclasses
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -241,9 +240,7 @@ def main(args: ProbeConfig) -> dict:
     per_target = {k: dict(zip(names, map(float, v))) for k, v in per.items()}
     res = {"hidden": names, "before": args.before, "r2": r2, "r2_per_target": per_target,
            "sensitivity": sens, "chunks": args.chunks}  # fmt: skip
-    data.atomic_write_text(out / "probe.json", json.dumps(res, indent=1))
-    data.atomic_write_text(out / "probe.md", text)
-    print(f"wrote {out}/probe.json, probe.md")
+    data.write_report(out / "probe", res, text)
     return res
 
 

@@ -20,7 +20,6 @@ Writes ``<run>/eval/goal_leak/results.{json,md}``.
 """
 
 import dataclasses
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,8 +132,7 @@ def main(args: LeakConfig) -> dict:
     out = Path(args.checkpoint) / "eval" / "goal_leak"
     res = {"before": args.before, "episodes": args.episodes, "eval_seed": args.eval_seed,
            "seeds": seeds, "r2": rows}  # fmt: skip
-    data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
-    data.atomic_write_text(out / "results.md", text)
+    data.write_report(out / "results", res, text)
     return res
 
 

@@ -179,8 +179,7 @@ def summarize(args: HistoryConfig) -> dict:
     res = {"draws": n, "labels": [a, b], "mean_diff": float(diff.mean()),
            "se_over_draws": se(diff), "per_draw_diff": diff.tolist(),
            "se_over_episodes": evaluate.standard_error((y - x).mean(0))}  # fmt: skip
-    data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
-    data.atomic_write_text(out / "results.md", text)
+    data.write_report(out / "results", res, text)
     return res
 
 
@@ -226,8 +225,7 @@ def main(args: HistoryConfig) -> dict:
            "clone_seed": clone_seed,
            "reward_block": args.reward_block, "obs_block": args.obs_block,
            "scores": {k: v.tolist() for k, v in scores.items()}}  # fmt: skip
-    data.atomic_write_text(out / "results.json", json.dumps(res, indent=1))
-    data.atomic_write_text(out / "results.md", text)
+    data.write_report(out / "results", res, text)
     return res
 
 

@@ -23,7 +23,6 @@ Shapes: ``R`` running episodes, ``D`` code depth, ``T`` the env's horizon.
 """
 
 import dataclasses
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,9 +145,7 @@ def main(args: OptimismConfig) -> dict:
     print(text)
     sub = evaluate.folder_name(args.compare)  # one folder per list of settings, as evaluate's
     out = Path(args.out or Path(args.checkpoint) / "eval" / "optimism" / sub / f"seed{args.seed}")
-    data.atomic_write_text(out / "optimism.json", json.dumps({"slots": slots, **res}, indent=1))
-    data.atomic_write_text(out / "optimism.md", text)
-    print(f"wrote {out}/optimism.json, optimism.md")
+    data.write_report(out / "optimism", {"slots": slots, **res}, text)
     return res
 
 

@@ -279,9 +279,7 @@ def main(args: OracleConfig) -> dict:
            "action_sources": sources,
            "slots": slots,
            "returns": {k: v.tolist() for k, v in returns.items()}}  # fmt: skip
-    data.atomic_write_text(out / "oracle.json", json.dumps(res, indent=1))
-    data.atomic_write_text(out / "oracle.md", text)
-    print(f"wrote {out}/oracle.json, oracle.md")
+    data.write_report(out / "oracle", res, text)
     return res
 
 

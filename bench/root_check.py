@@ -24,7 +24,6 @@ episodes, ``S`` root children, ``D`` code depth.
 """
 
 import dataclasses
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,9 +132,7 @@ def main(args: RootCheckConfig) -> dict:
     print(text)
     sub = evaluate.folder_name(args.compare)
     out = Path(args.out or Path(args.checkpoint) / "eval" / "root_check" / sub / f"seed{args.seed}")
-    data.atomic_write_text(out / "root_check.json", json.dumps({"slots": slots, **res}, indent=1))
-    data.atomic_write_text(out / "root_check.md", text)
-    print(f"wrote {out}/root_check.json, root_check.md")
+    data.write_report(out / "root_check", {"slots": slots, **res}, text)
     return res
 
 

@@ -426,10 +426,7 @@ def main(cfg: TablesConfig) -> dict:
     md = markdown(rows, cfg.table == "adroit", cfg.bc_draws)
     if todo:  # --no-train: the cells on disk, and the commands of the others
         md += "\n\nnot run yet:\n\n```bash\n" + "\n".join(todo) + "\n```"
-    data.atomic_write_text(
-        out / f"{name}.json", json.dumps({"rows": rows, "missing": todo}, indent=1)
-    )
-    data.atomic_write_text(out / f"{name}.md", md + "\n")
+    data.write_report(out / name, {"rows": rows, "missing": todo}, md, quiet=True)
     plot(rows, out / f"{name}.png", f"{name} ({cfg.preset} preset)")
     print(md)
     print(f"wrote {out}/{name}.md, .json, .png")

@@ -239,3 +239,21 @@ def test_minari_write_under_a_relative_data_dir(tmp_path, monkeypatch):
     data.write_minari(data.local_id("toy", "medium", 100_000), eps, "data")
     assert_same(eps, data.load_dataset("medium", "toy", "data", 100_000))
     assert [p.name for p in (tmp_path / "data/itap/toy").iterdir()] == ["medium-100k-v0"]
+
+
+def test_write_report_writes_both_files_whole_and_replaces(tmp_path, monkeypatch):
+    import json
+
+    stem = tmp_path / "deep" / "medium-expert"  # a dot-free stem whose name has a dash
+    data.write_report(stem, {"a": [1, 2]}, "| a |\n\n", quiet=True)
+    assert json.loads((tmp_path / "deep" / "medium-expert.json").read_text()) == {"a": [1, 2]}
+    assert (tmp_path / "deep" / "medium-expert.md").read_text() == "| a |\n"
+    # a failed write leaves the old report, never a half-written one
+    monkeypatch.setattr(data.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("disk")))
+    with pytest.raises(OSError):
+        data.write_report(stem, {"a": [3]}, "new", quiet=True)
+    assert json.loads((tmp_path / "deep" / "medium-expert.json").read_text()) == {"a": [1, 2]}
+    assert sorted(p.name for p in (tmp_path / "deep").iterdir() if not p.name.endswith(".tmp")) == [
+        "medium-expert.json",
+        "medium-expert.md",
+    ]
