@@ -627,6 +627,7 @@ class Plan:
     q: np.ndarray | None  # (R, S) root Q values
     root_stacks: np.ndarray | None  # (R, S, D)
     tree: Tree | None = None
+    root: dict | None = None  # model.node of the roots (a diagnostic's queries reuse it)
 
 
 def executed(model: PlannerModel, node, stack, cfg: PlannerConfig, generators) -> torch.Tensor:
@@ -652,7 +653,8 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, see
     root = model.node(obs, ctx, pad, seen)  # the tree's first level and the action's decode
     if cfg.tree_depth == 0:
         stack = model.greedy(root)
-        return Plan(stack, executed(model, root, stack, cfg, generators), None, None, None)
+        actions = executed(model, root, stack, cfg, generators)
+        return Plan(stack, actions, None, None, None, root=root)
     tree = search(build_tree(model, obs, ctx, pad, cfg, generators, seen, root), cfg)
     kids = tree.children(np.zeros(obs.shape[0], dtype=np.int64))
     rows = np.arange(obs.shape[0])[:, None]
@@ -663,4 +665,4 @@ def plan(model: PlannerModel, obs, ctx, pad, cfg: PlannerConfig, generators, see
     best = kids[rows[:, 0], np.lexsort((np.where(ok, q, -np.inf), visits), axis=1)[:, -1]]
     stack = torch.from_numpy(tree.stack[rows[:, 0], best]).to(ctx.device)
     actions = executed(model, root, stack, cfg, generators)
-    return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree)
+    return Plan(stack, actions, np.where(ok, visits, 0), q, tree.stack[rows, kids], tree, root)

@@ -59,7 +59,7 @@ def chosen_returns(run: config.Run, decision) -> dict:
     chosen root child with), and for a prior with the value read-out (``--prior.value-loss``)
     ``context``, what the read-out predicts (what ``value=context`` scores it with)."""
     m = run.model
-    node = m.node(decision.obs, decision.codes, decision.pad, decision.seen)
+    node = decision.plan.root  # the decision's own root pass
     stack = decision.plan.stack[:, None]
     out = {"code": m.current_return(node, stack)[:, 0].cpu().numpy()}
     if hasattr(m.prior, "value_head"):

@@ -72,7 +72,7 @@ def root_stats(run: config.Run, decision, cfg: mcts.PlannerConfig, generators) -
     logit, score = tree.logit[rows, kids], tree.score[rows, kids]
     chosen = decision.plan.stack.cpu().numpy()  # (R, D)
     at = (stacks == chosen[:, None]).all(-1) & ok  # (R, S): the executed child
-    node = m.node(decision.obs, decision.codes, decision.pad, decision.seen)
+    node = decision.plan.root  # the decision's own root pass
     D, dev = chosen.shape[1], decision.obs.device
     g, g_logit = mcts.greedy_candidate(m, node, R, D, dev)  # (R, 1, D), (R, 1)
     u = mcts.uniforms(generators, (1, cfg.n_outcomes, D)).to(dev)  # (R, 1, N, D)

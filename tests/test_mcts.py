@@ -311,6 +311,9 @@ def test_real_models_plan_without_shape_errors():
     assert out.visits.sum(1).tolist() == [c.iterations] * R
     greedy = mcts.plan(model, obs, ctx, pad, mcts.PlannerConfig(tree_depth=0), gens(range(R)))
     assert greedy.stack.shape == (R, 2)
+    fresh = model.node(obs, ctx, pad)  # the plan's root pass, as the diagnostics reuse it
+    for p in (out, greedy):
+        assert torch.equal(p.root["h"], fresh["h"]) and torch.equal(p.root["obs"], obs)
     for h in (1, 2):  # the decoder's G of the leaves' own tokens (at h = 1 the root's too)
         leaf = mcts.plan(model, obs, ctx, pad, dataclasses.replace(
             c, leaf_value="current", tree_depth=h), gens(range(R)))  # fmt: skip
