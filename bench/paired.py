@@ -15,11 +15,14 @@ names the ``evaluate.py`` command that makes it.
         --sets 0 2 3
     python bench/paired.py --runs runs/<seed 0> runs/<seed 1> runs/<seed 2> --a tree_depth=3 \
         --b bc=5 --compare tree_depth=3 tree_depth=0 bc=5 --sets 0 1
+    python bench/paired.py --runs runs/<B seed 0> runs/<B seed 1> --runs-b runs/<A seed 0> \
+        runs/<A seed 1> --a tree_depth=3 --b tree_depth=3 --sets 0 1
 
 With ``--runs`` (training seeds of one command), ``--a`` and ``--b`` are settings of each
 run: one pooled row per run, and ``over runs``, the mean of the runs' paired means +- its
 standard error over the runs (the training draw's spread, which the per-episode SE of one
-run does not hold).
+run does not hold). With ``--runs-b`` as well, b is read from the i-th of those runs instead
+(two training commands, seed by seed, on the same episodes).
 
 Shapes: ``n`` episodes per set (from the results files).
 """
@@ -67,6 +70,9 @@ class PairedConfig:
     runs: tuple[str, ...] = ()
     """Run folders (e.g. training seeds): ``a`` / ``b`` are then settings of each, paired
     within each run, then averaged over the runs (at least two)."""
+    runs_b: tuple[str, ...] = ()
+    """With ``--runs``: b's runs, one per run of ``--runs`` in the same order (e.g. the same
+    seeds of another training command): run i's ``a`` against run_b i's ``b``."""
 
 
 def split_column(spec: str) -> tuple[str, str]:
@@ -129,14 +135,20 @@ def over_runs(cfg: PairedConfig) -> dict:
             "--runs needs two or more run folders, and --a / --b as settings of each "
             f"(e.g. --a tree_depth=3 --b bc=5), got --a {cfg.a!r} --b {cfg.b!r}"
         )
+    if cfg.runs_b and len(cfg.runs_b) != len(cfg.runs):
+        raise ValueError(f"--runs-b needs one run per --runs run ({len(cfg.runs)}), got "
+                         f"{len(cfg.runs_b)}")  # fmt: skip
     rows = {}
-    for run in cfg.runs:
-        one = dataclasses.replace(cfg, a=f"{run}:{cfg.a}", b=f"{run}:{cfg.b}", runs=())
-        rows[Path(run).name] = paired_table(one)["rows"]["pooled"]
+    for run, run_b in zip(cfg.runs, cfg.runs_b or cfg.runs):
+        one = dataclasses.replace(cfg, a=f"{run}:{cfg.a}", b=f"{run_b}:{cfg.b}", runs=(),
+                                  runs_b=())  # fmt: skip
+        name = Path(run).name + (f" - {Path(run_b).name}" if cfg.runs_b else "")
+        rows[name] = paired_table(one)["rows"]["pooled"]
     # the runs' means as the samples (a run's mean difference is its a mean - its b mean)
     rows["over runs"] = summary(*(np.array([r[k] for r in rows.values()]) for k in ("a", "b")))
     return {"a": cfg.a, "b": cfg.b, "compare": list(cfg.compare), "sets": list(cfg.sets),
-            "regimes": list(cfg.regimes), "runs": list(cfg.runs), "rows": rows}  # fmt: skip
+            "regimes": list(cfg.regimes), "runs": list(cfg.runs), "runs_b": list(cfg.runs_b),
+            "rows": rows}  # fmt: skip
 
 
 def summary(x: np.ndarray, y: np.ndarray) -> dict:
@@ -185,6 +197,8 @@ def plot_runs(tables: list[dict], out) -> None:
 
 
 def main(cfg: PairedConfig) -> dict:
+    if cfg.runs_b and not cfg.runs:
+        raise ValueError("--runs-b pairs with --runs: give a's run folders with --runs")
     if cfg.plot and not cfg.runs:
         raise ValueError("--plot draws a --runs table: give the run folders with --runs")
     table = over_runs(cfg) if cfg.runs else paired_table(cfg)

@@ -530,6 +530,20 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     np.testing.assert_allclose(many["over runs"]["diff"], means.mean())
     np.testing.assert_allclose(many["over runs"]["diff_se"], means.std(ddof=1) / np.sqrt(2))
     assert "over runs (2)" in capsys.readouterr().out
+    # --runs-b: run i's a against run_b i's b (two commands seed by seed), here a against b
+    # and b against a, on the set (0) where both were evaluated on the same episodes
+    cross = paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare,
+                                            sets=(0,), runs=both, runs_b=both[::-1]))  # fmt: skip
+    per = [scores["a", 0]["tree_depth=3"] - scores["b", 0]["bc"],
+           scores["b", 0]["tree_depth=3"] - scores["a", 0]["bc"]]  # fmt: skip
+    np.testing.assert_allclose(cross["rows"]["a - b"]["diff"], per[0].mean())
+    np.testing.assert_allclose(cross["rows"]["over runs"]["diff"], np.mean([d.mean() for d in per]))
+    with pytest.raises(ValueError, match="set 2.*different episodes"):  # b's set 2 is another
+        paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare, sets=(2,),
+                                        runs=both, runs_b=both[::-1]))  # fmt: skip
+    with pytest.raises(ValueError, match="--runs-b needs one run per --runs run"):
+        paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare, runs=both,
+                                        runs_b=both[:1]))  # fmt: skip
     saved, png = tmp_path / "first.json", tmp_path / "plot" / "runs.png"
     paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare, sets=(0, 2),
                                     runs=both, out=str(saved)))  # fmt: skip
