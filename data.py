@@ -694,8 +694,8 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_report(stem: str | Path, result: dict, text: str, quiet: bool = False) -> None:
-    """A result as ``<stem>.json`` (the numbers) and ``<stem>.md`` (its table), both atomic."""
+def write_report(stem: str | Path, result: dict | list, text: str, quiet: bool = False) -> None:
+    """A result (JSON-able) as ``<stem>.json`` and its table as ``<stem>.md``, both atomic."""
     stem = Path(stem)
     atomic_write_text(stem.with_name(stem.name + ".json"), json.dumps(result, indent=1))
     atomic_write_text(stem.with_name(stem.name + ".md"), text.rstrip("\n") + "\n")
