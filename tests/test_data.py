@@ -1,3 +1,4 @@
+import json
 import pickle
 
 import h5py
@@ -242,8 +243,6 @@ def test_minari_write_under_a_relative_data_dir(tmp_path, monkeypatch):
 
 
 def test_write_report_writes_both_files_whole_and_replaces(tmp_path, monkeypatch):
-    import json
-
     stem = tmp_path / "deep" / "medium-expert"  # a dot-free stem whose name has a dash
     data.write_report(stem, {"a": [1, 2]}, "| a |\n\n", quiet=True)
     assert json.loads((tmp_path / "deep" / "medium-expert.json").read_text()) == {"a": [1, 2]}
