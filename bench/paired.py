@@ -201,6 +201,10 @@ def main(cfg: PairedConfig) -> dict:
         raise ValueError("--runs-b pairs with --runs: give a's run folders with --runs")
     if cfg.plot and not cfg.runs:
         raise ValueError("--plot draws a --runs table: give the run folders with --runs")
+    for flag, path, suffix in (("--out", cfg.out, ".json"), ("--plot", cfg.plot, ".png")):
+        if path and Path(path).suffix != suffix:
+            raise ValueError(f"{flag} {path}: the file is written as {suffix}; name it so "
+                             f"(e.g. {Path(path).with_suffix(suffix)})")  # fmt: skip
     table = over_runs(cfg) if cfg.runs else paired_table(cfg)
     print(markdown(table))
     if cfg.out:

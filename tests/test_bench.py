@@ -499,6 +499,9 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     np.testing.assert_allclose(five["set 2"]["diff"], d[8:].mean())
     with pytest.raises(ValueError, match=r"no episodes of regimes \[7.5\]"):
         paired.main(dataclasses.replace(cfg, regimes=(7.5,)))
+    with pytest.raises(ValueError, match=r"--out .*lead: the file is written as \.json"):
+        paired.main(dataclasses.replace(cfg, out=str(tmp_path / "lead")))  # nothing written
+    assert not (tmp_path / "lead").exists()
     for s in (0, 2):  # b's column from another results folder (--compare-b)
         src = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=s), compare)
         dst = evaluate.compare_dir(tmp_path / "b", config.EvalSettings(seed=s), ("bc=3",))
