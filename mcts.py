@@ -94,6 +94,11 @@ class PlannerConfig:
     and the best of many noisy estimates is an optimistic one: beta > 0 makes a stack the
     prior finds unlikely under this node's context prove more return for each nat it lies
     below the node's likeliest candidate (DESIGN.md "Score and backup")."""
+    outcome_risk: float = 0.0
+    """lambda: score a candidate by ``mean_n(v) - lambda * std_n(v)`` over its N outcome values
+    ``v = G^(L) + gamma^L G(next)`` instead of their mean (0 = the paper's): a candidate whose
+    sampled futures disagree (some of them a fall) counts less. Levels scored with outcomes
+    only (not ``value`` gl-only / context, nor the leaves of ``leaf_value`` current)."""
 
 
 VALUE_MODES = ("full", "gl-only", "blind", "context")
@@ -137,6 +142,10 @@ def check_config(cfg: PlannerConfig, form: str = data.FLAG) -> None:
         "act_depth": (cfg.act_depth >= 0, ">= 0 (0: the whole stack)"),
         "act_mean": (cfg.act_mean >= 0, ">= 0 (0: off)"),
         "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: the paper's score)"),
+        "outcome_risk": (cfg.outcome_risk >= 0 and (cfg.outcome_risk == 0
+                                                     or cfg.value in ("full", "blind")),
+                         ">= 0 (0: the paper's mean over the outcomes), and only with value full "
+                         "or blind (the others score without outcomes)"),
         "leaf_value": (cfg.leaf_value in LEAF_VALUES and (cfg.leaf_value == "outcomes"
                                                           or cfg.value in ("full", "blind")),
                        f"one of {', '.join(LEAF_VALUES)} (leaf_value current scores by the "
@@ -286,10 +295,20 @@ def score_candidates(model, node, stacks, u, cfg: PlannerConfig):
     GL, G_next, obs_next = model.decode_candidates(node, stacks, outcomes)
     if cfg.value == "gl-only":
         return GL, GL, G_next, obs_next
+    score = outcome_score(GL, G_next, cfg.gamma**cfg.macro_len, cfg.outcome_risk)
+    return score, GL, G_next, obs_next
+
+
+def outcome_score(GL, G_next, discount: float, risk: float = 0.0) -> torch.Tensor:
+    """Alg. step 4: ``mean_n(G^(L) + discount * G(next)_n)`` for G^(L) ``(P, S)`` and G(next)
+    ``(P, S, N)`` -> ``(P, S)``; with ``risk`` > 0 less ``risk`` times the N values' std."""
     # NOTE(deviation): the appendix adds G^(L) + G(next) undiscounted; we discount the next
     # token's return by gamma^L, as the backup does (DESIGN.md "Score and backup").
-    score = (GL.unsqueeze(-1) + cfg.gamma**cfg.macro_len * G_next).mean(-1)
-    return score, GL, G_next, obs_next
+    v = GL.unsqueeze(-1) + discount * G_next
+    if not risk:
+        return v.mean(-1)
+    # NOTE(deviation): not in the paper (off by default): a risk-averse score
+    return v.mean(-1) - risk * v.std(-1, correction=0)
 
 
 def greedy_candidate(model, node, P: int, D: int, device):

@@ -389,6 +389,39 @@ def test_prior_weight_discounts_what_the_prior_finds_unlikely():
     assert (mcts.prior_penalty(l) <= 0).all() and (mcts.prior_penalty(l).amax(1) == 0).all()
 
 
+def test_outcome_risk_scores_the_mean_less_the_outcomes_spread():
+    v = torch.tensor([[1.0, 2.0], [3.0, 0.0]])
+    G = torch.tensor([[[0.0, 2.0, 4.0, 6.0], [3.0, 3.0, 3.0, 3.0]], [[1.0, -1.0, 1.0, -1.0]] * 2])
+    assert torch.allclose(mcts.outcome_score(v, G, 0.5), v + 0.5 * G.mean(-1))
+    # std over the four values v + 0.5 G: sqrt(5) / 2, 0 | 0.5, 0.5
+    want = v + 0.5 * G.mean(-1) - 2.0 * torch.tensor([[5**0.5 / 2, 0.0], [0.5, 0.5]])
+    assert torch.allclose(mcts.outcome_score(v, G, 0.5, risk=2.0), want)
+    # in the tree: the same candidates, each kept child scored mean - risk * std of its outcomes
+    model = Fake(np.random.default_rng(6).normal(size=997), next_scale=1.0)
+    obs, ctx, pad = roots(2)
+    c = cfg(tree_depth=1, outcome_risk=1.5)
+    mcts.build_tree(model, obs, ctx, pad, cfg(tree_depth=1), gens([0, 1]))
+    tree = mcts.build_tree(model, obs, ctx, pad, c, gens([0, 1]))
+    assert torch.equal(model.calls[0], model.calls[1])
+    gen = gens([0, 1])  # each root's stream: the candidates' uniforms, then the outcomes'
+    mcts.uniforms(gen, (1, 16, 1))
+    out = (mcts.uniforms(gen, (1, 16, c.n_outcomes, 1)) * model.K).long().reshape(2, 16, -1)
+    cand = model.calls[1][..., 0]
+    want = mcts.outcome_score(model._v(cand), model._v(out), c.gamma**c.macro_len, 1.5)
+    for r in range(2):
+        on = tree.valid[r] & (tree.level == 1)
+        k = torch.from_numpy(tree.stack[r, on, 0])
+        got = {int(a): float(b) for a, b in zip(k, torch.from_numpy(tree.score[r, on]))}
+        mine = {int(cand[r, j]): float(want[r, j]) for j in range(16)}
+        assert len(got) == 8 and all(got[k] == pytest.approx(mine[k], abs=1e-5) for k in got)
+        # the kept 8 are the best 8 by the risk-averse score
+        assert min(got.values()) >= sorted(mine.values())[-8] - 1e-5
+    with pytest.raises(ValueError, match="outcome-risk"):
+        mcts.check_config(cfg(outcome_risk=1.0, value="gl-only"))
+    with pytest.raises(ValueError, match="outcome-risk"):
+        mcts.check_config(cfg(outcome_risk=-1.0))
+
+
 def test_value_context_scores_with_the_models_context_return():
     model = Fake(np.random.default_rng(5).normal(size=997))
     obs, ctx, pad = roots(2)
