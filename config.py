@@ -133,7 +133,8 @@ class TrainConfig:
     context_len: int = 6
     """c (paper: 6), for the RQ-VAE and the prior; changing it trains a new model."""
     gamma: float = 0.99
-    """Discount of the returns in the tokens and of the planner's backup."""
+    """Discount of the returns in the tokens and of the planner's backup (paper: 0.99; the
+    MuJoCo ``cpu`` preset: ``MUJOCO_CPU_GAMMA``)."""
     absorbing: bool = False
     """Terminations are absorbing: the token after a fall is a training target with zero
     return (DESIGN.md "Terminations are absorbing"). Off by default: on Hopper medium it
@@ -201,6 +202,14 @@ ADROIT_CPU_LAYERS = 4
 ``cpu`` preset keeps 2). On pen expert, three seeds, over 2 layers: +3.8 +- 4.4 on the table's
 50 episodes and +9.0 +- 3.9 on a fresh set, +6.4 +- 2.9 over both (docs/adroit.md), at 1.4
 times the training time."""
+MUJOCO_CPU_GAMMA = 0.995
+"""Discount of the MuJoCo ``cpu`` preset. NOTE(deviation): the paper's table gives 0.99. The
+planner scores a candidate by its decoded ``G^(L) + gamma^L G(next)``, and at 0.99 the data's
+return-to-go G weighs the next ~100 steps: a fall 200 steps ahead hardly shows in it, and the
+data's agents fall within ~350. At 0.995 (~200 steps) on Hopper medium, two seeds, 60 paired
+episodes each on the validation set (``--eval.seed 2``): I-TAP +29.6 / +19.2 over 0.99 of the
+same seeds, H = 0 (which reads no value) level (docs/results.md, "The discount"). Adroit's
+episodes are 100-200 steps long and keep the paper's 0.99."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
@@ -250,6 +259,8 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
         cfg.rqvae = dataclasses.replace(cfg.rqvae, depth=ADROIT_DEPTH.get(dataset, 3))
         cfg.eval = dataclasses.replace(cfg.eval, episodes=ADROIT_EPISODES)
+    if preset == "cpu" and not adroit:
+        cfg.gamma = MUJOCO_CPU_GAMMA
     if adroit and preset == "cpu":
         size = dict(width=ADROIT_CPU_WIDTH, n_layer=ADROIT_CPU_LAYERS)
         cfg.rqvae = dataclasses.replace(cfg.rqvae, **size)
