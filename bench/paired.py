@@ -167,24 +167,36 @@ def markdown(table: dict) -> str:
     return "\n".join(lines)
 
 
+def seed_of(name: str) -> str:
+    """A run folder's training seed (``runs/<env>__<exp>__<seed>__<time>``), else its name."""
+    return name.split("__")[-2] if name.count("__") >= 3 else name
+
+
 def plot_runs(tables: list[dict], out) -> None:
     """Each ``--runs`` table's per-run paired difference (± SE over its episodes) and its mean
-    over runs (± SE over runs), one series per table, the runs side by side."""
+    over runs (± SE over runs), one series per table, the runs side by side by training seed
+    (so that two training commands' runs of the same seeds line up)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [k for k in tables[0]["rows"] if k != "over runs"] + ["over runs"]
+    by_seed = [{seed_of(k): r for k, r in t["rows"].items()} for t in tables]
+    seeds = list(dict.fromkeys(k for rows in by_seed for k in rows if k != "over runs"))
+    seeds.sort(key=lambda k: (not k.isdigit(), int(k) if k.isdigit() else 0))
+    names = seeds + ["over runs"]
     fig, ax = plt.subplots(figsize=(1.2 * len(names) + 2, 3.6))
     width = 0.8 / len(tables)
-    for i, t in enumerate(tables):
-        rows = [t["rows"][n] for n in names]
-        x = np.arange(len(names)) + (i - (len(tables) - 1) / 2) * width
-        ax.errorbar(x, [r["diff"] for r in rows], [r["diff_se"] for r in rows], fmt="o",
-                    capsize=3, label=f"{t['a']} − {t['b']}")  # fmt: skip
+    for i, (t, rows) in enumerate(zip(tables, by_seed)):
+        at = [j for j, n in enumerate(names) if n in rows]
+        x = np.array(at) + (i - (len(tables) - 1) / 2) * width
+        exps = {k.split("__")[1] for k in t["rows"] if k.count("__") >= 3}
+        what = f"{exps.pop()}: " if len(exps) == 1 and len(tables) > 1 else ""
+        ax.errorbar(x, [rows[names[j]]["diff"] for j in at],
+                    [rows[names[j]]["diff_se"] for j in at], fmt="o", capsize=3,
+                    label=f"{what}{t['a']} − {t['b']}")  # fmt: skip
     ax.axhline(0, color="k", lw=0.8)
-    ax.set_xticks(np.arange(len(names)), [n.split("__")[-2] if "__" in n else n for n in names])
+    ax.set_xticks(np.arange(len(names)), names)
     ax.set_xlabel("run (training seed)")
     ax.set_ylabel("paired difference (normalized score)")
     ax.legend(fontsize=8)

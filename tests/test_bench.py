@@ -553,6 +553,17 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     paired.main(paired.PairedConfig(a="bc", b="tree_depth=3", compare=compare, sets=(0, 2),
                                     runs=both, plot=str(png), plot_with=(str(saved),)))  # fmt: skip
     assert png.is_file() and png.stat().st_size > 0
+    # two training commands' runs line up by their training seed, whatever else their names say
+    assert paired.seed_of("runs/hopper__g995__3__1797897739") == "3" and paired.seed_of("a") == "a"
+    row = {"diff": 1.0, "diff_se": 0.5}
+    first = {"a": "x", "b": "y", "rows": {"runs/hopper__new__1__9": row, "over runs": row}}
+    other = {
+        "a": "x",
+        "b": "y",
+        "rows": {"runs/hopper__old__0__8": row, "runs/hopper__old__1__8": row, "over runs": row},
+    }
+    paired.plot_runs([first, other], tmp_path / "by-seed.png")  # seed 0 only in one of them
+    assert (tmp_path / "by-seed.png").stat().st_size > 0
     with pytest.raises(ValueError, match="--plot draws a --runs table"):
         paired.main(dataclasses.replace(cfg, plot=str(png)))
     with pytest.raises(ValueError, match="settings of each"):
