@@ -259,12 +259,12 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         cfg.planner = dataclasses.replace(cfg.planner, **mcts.PLANNER_PRESETS["paper-adroit"])
         cfg.rqvae = dataclasses.replace(cfg.rqvae, depth=ADROIT_DEPTH.get(dataset, 3))
         cfg.eval = dataclasses.replace(cfg.eval, episodes=ADROIT_EPISODES)
-    if preset == "cpu" and not adroit:
-        cfg.gamma = MUJOCO_CPU_GAMMA
-    if adroit and preset == "cpu":
+    if preset == "cpu" and adroit:
         size = dict(width=ADROIT_CPU_WIDTH, n_layer=ADROIT_CPU_LAYERS)
         cfg.rqvae = dataclasses.replace(cfg.rqvae, **size)
         cfg.prior = dataclasses.replace(cfg.prior, **size)
+    elif preset == "cpu":
+        cfg.gamma = MUJOCO_CPU_GAMMA
     return sync(cfg)
 
 

@@ -102,6 +102,8 @@ class PlannerConfig:
 
 
 VALUE_MODES = ("full", "gl-only", "blind", "context")
+OUTCOME_VALUES = ("full", "blind")
+"""The value modes that score candidates over their sampled outcomes."""
 LEAF_VALUES = ("outcomes", "current")
 
 PLANNER_PRESETS = {
@@ -143,11 +145,11 @@ def check_config(cfg: PlannerConfig, form: str = data.FLAG) -> None:
         "act_mean": (cfg.act_mean >= 0, ">= 0 (0: off)"),
         "prior_weight": (cfg.prior_weight >= 0, ">= 0 (0: the paper's score)"),
         "outcome_risk": (cfg.outcome_risk >= 0 and (cfg.outcome_risk == 0
-                                                     or cfg.value in ("full", "blind")),
+                                                     or cfg.value in OUTCOME_VALUES),
                          ">= 0 (0: the paper's mean over the outcomes), and only with value full "
                          "or blind (the others score without outcomes)"),
         "leaf_value": (cfg.leaf_value in LEAF_VALUES and (cfg.leaf_value == "outcomes"
-                                                          or cfg.value in ("full", "blind")),
+                                                          or cfg.value in OUTCOME_VALUES),
                        f"one of {', '.join(LEAF_VALUES)} (leaf_value current scores by the "
                        "decoded G: only with value full or blind)"),
     }, form)  # fmt: skip
