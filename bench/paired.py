@@ -167,9 +167,16 @@ def markdown(table: dict) -> str:
     return "\n".join(lines)
 
 
+def name_parts(name: str) -> tuple[str, str]:
+    """A run folder's (exp_name, training seed) (``runs/<env>__<exp>__<seed>__<time>``), else
+    ("", its name)."""
+    parts = name.split("__")
+    return (parts[1], parts[-2]) if len(parts) >= 4 else ("", name)
+
+
 def seed_of(name: str) -> str:
-    """A run folder's training seed (``runs/<env>__<exp>__<seed>__<time>``), else its name."""
-    return name.split("__")[-2] if name.count("__") >= 3 else name
+    """A run folder's training seed, else its name."""
+    return name_parts(name)[1]
 
 
 def plot_runs(tables: list[dict], out) -> None:
@@ -190,7 +197,7 @@ def plot_runs(tables: list[dict], out) -> None:
     for i, (t, rows) in enumerate(zip(tables, by_seed)):
         at = [j for j, n in enumerate(names) if n in rows]
         x = np.array(at) + (i - (len(tables) - 1) / 2) * width
-        exps = {k.split("__")[1] for k in t["rows"] if k.count("__") >= 3}
+        exps = {name_parts(k)[0] for k in t["rows"]} - {""}
         what = f"{exps.pop()}: " if len(exps) == 1 and len(tables) > 1 else ""
         ax.errorbar(x, [rows[names[j]]["diff"] for j in at],
                     [rows[names[j]]["diff_se"] for j in at], fmt="o", capsize=3,
