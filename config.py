@@ -206,7 +206,7 @@ MUJOCO_CPU_GAMMA = 0.995
 """Discount of the MuJoCo ``cpu`` preset. NOTE(deviation): the paper's table gives 0.99. The
 planner scores a candidate by its decoded ``G^(L) + gamma^L G(next)``, and at 0.99 the data's
 return-to-go G weighs the next ~100 steps: a fall 200 steps ahead hardly shows in it, and the
-data's agents fall within ~350. At 0.995 (~200 steps) on Hopper medium, two seeds, 60 paired
+data's agents fall after ~330. At 0.995 (~200 steps) on Hopper medium, two seeds, 60 paired
 episodes each on the validation set (``--eval.seed 2``): I-TAP +29.6 / +19.1 over 0.99 of the
 same seeds, H = 0 (which reads no value) level (docs/results.md, "The discount"). Adroit's
 episodes are 100-200 steps long and keep the paper's 0.99."""
