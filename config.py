@@ -134,7 +134,7 @@ class TrainConfig:
     """c (paper: 6), for the RQ-VAE and the prior; changing it trains a new model."""
     gamma: float = 0.99
     """Discount of the returns in the tokens and of the planner's backup (paper: 0.99; the
-    MuJoCo ``cpu`` preset: ``MUJOCO_CPU_GAMMA``)."""
+    ``cpu`` preset on Hopper: ``MUJOCO_CPU_GAMMA``)."""
     absorbing: bool = False
     """Terminations are absorbing: the token after a fall is a training target with zero
     return (DESIGN.md "Terminations are absorbing"). Off by default: on Hopper medium it
@@ -202,14 +202,17 @@ ADROIT_CPU_LAYERS = 4
 ``cpu`` preset keeps 2). On pen expert, three seeds, over 2 layers: +3.8 +- 4.4 on the table's
 50 episodes and +9.0 +- 3.9 on a fresh set, +6.4 +- 2.9 over both (docs/adroit.md), at 1.4
 times the training time."""
-MUJOCO_CPU_GAMMA = 0.995
-"""Discount of the MuJoCo ``cpu`` preset. NOTE(deviation): the paper's table gives 0.99. The
-planner scores a candidate by its decoded ``G^(L) + gamma^L G(next)``, and at 0.99 the data's
-return-to-go G weighs the next ~100 steps: a fall 200 steps ahead hardly shows in it, and the
-data's agents fall after ~330. At 0.995 (~200 steps) on Hopper medium, two seeds, 60 paired
-episodes each on the validation set (``--eval.seed 2``): I-TAP +29.6 / +19.1 over 0.99 of the
-same seeds, H = 0 (which reads no value) level (docs/results.md, "The discount"). Adroit's
-episodes are 100-200 steps long and keep the paper's 0.99."""
+MUJOCO_CPU_GAMMA = {"hopper": 0.995}
+"""Discount of the ``cpu`` preset where it is not the paper's 0.99. NOTE(deviation): the
+paper's table gives 0.99. The planner scores a candidate by its decoded ``G^(L) + gamma^L
+G(next)``, and at 0.99 the data's return-to-go G weighs the next ~100 steps: a fall 200 steps
+ahead hardly shows in it, and Hopper medium's agents fall after ~330. At 0.995 (~200 steps) on
+Hopper medium, two seeds, 60 paired episodes each on the validation set (``--eval.seed 2``):
+I-TAP +29.6 / +19.1 over 0.99 of the same seeds, H = 0 (which reads no value) level; Hopper
+medium-expert 89.0 against 62.0 (docs/results.md, "The discount"). Walker2d keeps 0.99: on
+its medium-expert data 0.995 scored lower (two seeds, the same validation set; docs/results.md,
+"Medium-expert at the discount 0.995"). Adroit's episodes are 100-200 steps long and keep
+0.99 too."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
@@ -264,7 +267,7 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         cfg.rqvae = dataclasses.replace(cfg.rqvae, **size)
         cfg.prior = dataclasses.replace(cfg.prior, **size)
     elif preset == "cpu":
-        cfg.gamma = MUJOCO_CPU_GAMMA
+        cfg.gamma = MUJOCO_CPU_GAMMA.get(env, cfg.gamma)
     return sync(cfg)
 
 

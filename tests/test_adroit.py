@@ -116,9 +116,12 @@ def test_adroit_presets_plan_over_distinct_completions(preset, dataset):
     # the paper's score on Adroit and with the paper preset; the prior penalty on MuJoCo cpu
     assert cfg.planner.prior_weight == 0.0
     assert hopper.planner.prior_weight == (1.0 if preset == "cpu" else 0.0)
-    # the paper's discount on Adroit and with the paper preset; a longer one on MuJoCo cpu
+    # the paper's discount on Adroit, on Walker2d and with the paper preset; a longer one on
+    # Hopper cpu
     assert cfg.gamma == cfg.planner.gamma == 0.99
     assert hopper.gamma == hopper.planner.gamma == (0.995 if preset == "cpu" else 0.99)
+    walker = config.preset_config(preset, "walker2d")
+    assert walker.gamma == walker.planner.gamma == 0.99
     # J = 4 completions of distinct depth-1 codes: 64 root candidates, kappa keeps 7 of them
     assert collect_keep(cfg) == 7
     with pytest.raises(ValueError, match="all the same stack"):
