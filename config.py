@@ -210,9 +210,9 @@ ahead hardly shows in it, and Hopper medium's agents fall after ~330. At 0.995 (
 Hopper medium, two seeds, 60 paired episodes each on the validation set (``--eval.seed 2``):
 I-TAP +29.6 / +19.1 over 0.99 of the same seeds, H = 0 (which reads no value) level; Hopper
 medium-expert 89.0 against 62.0 (docs/results.md, "The discount"). Walker2d keeps 0.99: on
-its medium-expert data 0.995 scored lower (two seeds, the same validation set; docs/results.md,
-"Medium-expert at the discount 0.995"). Adroit's episodes are 100-200 steps long and keep
-0.99 too."""
+its medium-expert data 0.99 scored +9.1 +- 2.4 over 0.995 (two seeds, the same validation set;
+docs/results.md, "Medium-expert at the discount 0.995"). Adroit's episodes are 100-200 steps
+long and keep 0.99 too."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
