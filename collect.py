@@ -9,8 +9,9 @@ Two steps:
    training regimes at once (one env per regime, so each regime gets the same data) and keeps
    actor snapshots along training in ``policies/{env}/``. These small files are committed.
 2. ``python collect.py --env hopper --dataset medium`` rolls out the committed snapshots in
-   parallel (one batched policy call for all envs) and writes a local Minari dataset under
-   ``data/``:
+   parallel (one batched policy call for all envs; each (snapshot, regime) as two parts with
+   random streams of their own, spread over one process per CPU core, ``--workers``, which
+   does not change the transitions) and writes a local Minari dataset under ``data/``:
    * ``medium``: the snapshot whose return is closest to one third of the expert return;
    * ``medium-replay``: every snapshot up to the medium one, an equal share of steps each
      (the sequence of policies whose data the medium policy's replay buffer held);
@@ -33,8 +34,11 @@ import dataclasses
 import hashlib
 import importlib.metadata
 import json
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,6 +94,9 @@ class CollectConfig:
     """Adroit cloned: behaviour-cloning steps (batch 256)."""
     num_envs: int = 32
     """Parallel envs during rollout."""
+    workers: int = 0
+    """Processes rolling out at once (0: one per CPU core for a dataset of 50k transitions or
+    more, else this process alone); the transitions do not depend on it."""
     eval_episodes: int = 5
     """Episodes per regime when scoring snapshots."""
     seed: int = 0
@@ -176,39 +183,46 @@ def save_snapshot(sb3_actor: nn.Module, path: Path) -> None:
     data.atomic_save(state, path)
 
 
-def rollout(
-    name: str,
-    actors: list[Actor],
-    regimes,
-    steps_per_actor: int | None,
-    episodes: int | None,
-    num_envs: int,
-    seed: int,
-    desc: str = "rollout",
-) -> list[data.Episode]:
-    """Roll out each actor on every regime, ``num_envs`` episodes at a time, one batched call.
+ROLLOUT_PARTS = 2
+"""Each (actor, regime) of a rollout is collected as this many independent parts, each with
+its own random streams, so that several processes can share a dataset (``--workers``); the
+episodes do not depend on how many processes there are."""
+DATA_SEED_BASE = 2**40
+"""The env-reset and policy-noise seeds of the data start here, apart from the evaluation's
+episode seeds (``evaluate.episode_seeds``: small integers)."""
 
-    Per (actor, regime) it collects either ``episodes`` whole episodes or episodes until
-    ``steps_per_actor`` transitions (the last episode is cut and marked truncated). An actor
-    is anything with ``act(obs (R, obs_dim), torch.Generator) -> (R, act_dim)``.
-    """
+
+def part_seeds(seed: int, part: int) -> tuple[int, int]:
+    """-> (policy-noise seed, first env-reset seed) of part ``part`` of a rollout drawn with
+    ``seed``: disjoint ranges of 2**24 episodes each, one per (seed, part)."""
+    if not 0 <= part < 1000:
+        raise ValueError(f"a rollout has at most 1000 parts, not {part + 1}")
+    key = seed * 1000 + part
+    return DATA_SEED_BASE + key, DATA_SEED_BASE + key * 2**24
+
+
+def share(total: int | None, k: int, parts: int = ROLLOUT_PARTS) -> int | None:
+    """Part ``k``'s share of ``total`` steps or episodes (None stays None)."""
+    return None if total is None else total // parts + (k < total % parts)
+
+
+def rollout_part(name, actor, regime, steps, episodes, num_envs, seed, part, progress=None):
+    """One part of ``rollout``: ``actor`` on ``regime``, ``num_envs`` episodes at a time,
+    until ``episodes`` whole episodes or ``steps`` transitions (the last episode cut and
+    marked truncated); ``progress(n)`` is told of each n new steps or episodes. One torch
+    thread (the policy's rounding does not depend on the caller's threads)."""
     spec = envs.get_spec(name)
-    episodes_out = []
-    jobs = [(a, r) for a in range(len(actors)) for r in regimes]
-    gen = torch.Generator().manual_seed(seed)
-    ep_seed = seed * 1_000_003
-    per_job = episodes if episodes is not None else steps_per_actor
-    bar = tqdm(total=len(jobs) * per_job, desc=desc, unit="episode" if episodes else "step")
-    for a, regime in jobs:
-        batch = envs.EnvBatch(name, [regime] * num_envs)
-        done_steps, done_eps = 0, 0
-        while (episodes is None or done_eps < episodes) and (
-            steps_per_actor is None or done_steps < steps_per_actor
-        ):
+    noise_seed, ep_seed = part_seeds(seed, part)
+    gen = torch.Generator().manual_seed(noise_seed)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    batch = envs.EnvBatch(name, [regime] * num_envs)
+    out, done_steps, done_eps = [], 0, 0
+    try:
+        while (episodes is None or done_eps < episodes) and (steps is None or done_steps < steps):
             n = num_envs if episodes is None else min(num_envs, episodes - done_eps)
-            seeds = range(ep_seed, ep_seed + num_envs)
+            obs0 = batch.reset(range(ep_seed, ep_seed + num_envs))
             ep_seed += num_envs
-            obs0 = batch.reset(seeds)
             T = spec.max_steps
             obs = np.zeros((T + 1, num_envs, spec.obs_dim))
             act = np.zeros((T, num_envs, spec.act_dim))
@@ -217,16 +231,14 @@ def rollout(
             length = np.full(num_envs, T)
             obs[0] = obs0
             for t in range(T):
-                act[t] = actors[a].act(obs[t], gen)
+                act[t] = actor.act(obs[t], gen)
                 # EnvBatch.step returns a fresh array: no view of a reused buffer is stored.
                 obs[t + 1], rew[t], term[t], trunc = batch.step(act[t])
                 length[(term[t] | trunc) & (length == T)] = t + 1
                 if batch.done.all():
                     break
             for i in range(n):
-                L = int(length[i])
-                if steps_per_actor is not None:
-                    L = min(L, steps_per_actor - done_steps)
+                L = int(length[i]) if steps is None else min(int(length[i]), steps - done_steps)
                 if L <= 0:
                     break
                 ep = data.Episode(
@@ -240,13 +252,72 @@ def rollout(
                 ep.truncations[-1] = not ep.terminations[-1]
                 if name in envs.ADROIT:
                     ep.success = float(batch.success[i])
-                episodes_out.append(ep)
+                out.append(ep)
                 done_steps += L
                 done_eps += 1
-                bar.update(1 if episodes is not None else L)
+                if progress is not None:
+                    progress(1 if episodes is not None else L)
+    finally:
         batch.close()
+        torch.set_num_threads(threads)
+    return out
+
+
+_COUNTER = None  # a worker process's share of the progress bar (``_worker_init``)
+
+
+def _worker_init(counter) -> None:
+    global _COUNTER
+    _COUNTER = counter
+
+
+def _count(n: int) -> None:
+    with _COUNTER.get_lock():
+        _COUNTER.value += n
+
+
+def _rollout_part_in_worker(*args):
+    return rollout_part(*args, progress=_count)
+
+
+def rollout(
+    name: str,
+    actors: list,
+    regimes,
+    steps_per_actor: int | None,
+    episodes: int | None,
+    num_envs: int,
+    seed: int,
+    desc: str = "rollout",
+    workers: int = 1,
+) -> list[data.Episode]:
+    """Roll out each actor on every regime, ``num_envs`` episodes at a time, one batched call.
+
+    Per (actor, regime) it collects either ``episodes`` whole episodes or episodes until
+    ``steps_per_actor`` transitions, as ``ROLLOUT_PARTS`` parts (``rollout_part``: the last
+    episode of each is cut and marked truncated), on ``workers`` processes (spawned; 1: this
+    one), in the same order and with the same transitions whatever ``workers`` is. An actor is
+    anything picklable with ``act(obs (R, obs_dim), torch.Generator) -> (R, act_dim)``.
+    """
+    jobs = [(a, r) for a in range(len(actors)) for r in regimes]
+    parts = [(name, actors[a], r, share(steps_per_actor, k), share(episodes, k), num_envs,
+              seed, j * ROLLOUT_PARTS + k)
+             for j, (a, r) in enumerate(jobs) for k in range(ROLLOUT_PARTS)]  # fmt: skip
+    per_job = episodes if episodes is not None else steps_per_actor
+    bar = tqdm(total=len(jobs) * per_job, desc=desc, unit="episode" if episodes else "step")
+    if workers <= 1:
+        results = [rollout_part(*p, progress=bar.update) for p in parts]
+    else:
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process holding torch threads
+        counter = ctx.Value("q", 0)
+        with ProcessPoolExecutor(min(workers, len(parts)), ctx, _worker_init, (counter,)) as pool:
+            futures = [pool.submit(_rollout_part_in_worker, *p) for p in parts]
+            while wait(futures, timeout=0.5).not_done:
+                bar.update(counter.value - bar.n)
+            results = [f.result() for f in futures]
+        bar.update(counter.value - bar.n)
     bar.close()
-    return episodes_out
+    return [ep for part in results for ep in part]
 
 
 def score_snapshots(cfg: CollectConfig) -> dict:
@@ -412,12 +483,12 @@ def adroit_datasets(cfg: CollectConfig, wanted) -> dict[str, list[data.Episode]]
     demonstrations, half rollouts of a behaviour-cloning policy fitted to them. ``human``
     (door only): the human demonstrations."""
     spec = envs.get_spec(cfg.env)
-    episodes = max(1, cfg.size // spec.max_steps)
+    episodes, w = max(1, cfg.size // spec.max_steps), worker_count(cfg)
     expert = DapgPolicy.load(cfg.env, cfg.policy_dir)
     parts = {}
     if "expert" in wanted:
         parts["expert"] = rollout(
-            cfg.env, [expert], [0.0], None, episodes, cfg.num_envs, cfg.seed, "expert"
+            cfg.env, [expert], [0.0], None, episodes, cfg.num_envs, cfg.seed, "expert", w
         )
     if {"cloned", "human"} & set(wanted):
         if cfg.env == "door":
@@ -427,7 +498,7 @@ def adroit_datasets(cfg: CollectConfig, wanted) -> dict[str, list[data.Episode]]
                 raise ValueError("--dataset human: only door has human demonstrations here")
             # NOTE(deviation): D4RL clones 25 human demonstrations per task; only door's are
             # public here, so pen, hammer and relocate clone 25 episodes of the expert policy.
-            demos = rollout(cfg.env, [expert], [0.0], None, 25, 25, cfg.seed + 5, "demos")
+            demos = rollout(cfg.env, [expert], [0.0], None, 25, 25, cfg.seed + 5, "demos", w)
         if "human" in wanted:
             parts["human"] = demos
     if "cloned" in wanted:
@@ -437,9 +508,19 @@ def adroit_datasets(cfg: CollectConfig, wanted) -> dict[str, list[data.Episode]]
         # the demonstrations are repeated until they fill half of the transitions
         reps = max(1, round(half * spec.max_steps / n_demo))
         parts["cloned"] = demos * reps + rollout(
-            cfg.env, [clone], [0.0], None, half, cfg.num_envs, cfg.seed + 3, "cloned"
+            cfg.env, [clone], [0.0], None, half, cfg.num_envs, cfg.seed + 3, "cloned", w
         )
     return parts
+
+
+def worker_count(cfg: CollectConfig) -> int:
+    """``cfg.workers``, or for 0 one process per CPU core when the dataset is large enough
+    (50k transitions) to repay starting them (a few seconds each), else 1."""
+    if cfg.workers < 0:
+        raise ValueError(f"--workers {cfg.workers}: give 1 or more (0: one per CPU core)")
+    if cfg.workers:
+        return cfg.workers
+    return len(os.sched_getaffinity(0)) if (cfg.size or default_size(cfg.env)) >= 50_000 else 1
 
 
 def default_size(name: str) -> int:
@@ -453,6 +534,7 @@ def build_datasets(cfg: CollectConfig) -> dict:
     """Roll out the committed policies and write the requested datasets."""
     spec = envs.get_spec(cfg.env)
     cfg = dataclasses.replace(cfg, size=cfg.size or default_size(cfg.env))
+    worker_count(cfg)  # a bad --workers fails before any work
     names = DATASETS
     if cfg.env in envs.ADROIT:
         names = ADROIT_DATASETS if cfg.env == "door" else ADROIT_DATASETS[:2]
@@ -486,7 +568,7 @@ def build_datasets(cfg: CollectConfig) -> dict:
 
     def episodes_of(snapshot: str, steps: int, seed: int) -> list[data.Episode]:
         actor = load_actor(pdir / f"{snapshot}.pt")
-        return rollout(cfg.env, [actor], regimes, steps, None, n, seed, snapshot)
+        return rollout(cfg.env, [actor], regimes, steps, None, n, seed, snapshot, worker_count(cfg))
 
     def medium_replay() -> list[data.Episode]:
         # NOTE(deviation): D4RL's medium-replay is the SAC replay buffer itself. We keep only
@@ -496,8 +578,9 @@ def build_datasets(cfg: CollectConfig) -> dict:
         upto = names[: names.index(medium) + 1]
         actors = [load_actor(pdir / f"{s}.pt") for s in upto]
         steps = max(1, per_regime // len(upto))
+        w = worker_count(cfg)
         return rollout(
-            cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay"
+            cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay", w
         )
 
     half = per_regime // 2

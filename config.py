@@ -632,8 +632,9 @@ def load_episodes(cfg: TrainConfig) -> list[data.Episode]:
     ``cfg.pomdp``."""
     ours = cfg.dataset in collect.DATASETS + collect.ADROIT_DATASETS
     build = collect.CollectConfig(
-        env=cfg.env, dataset=cfg.dataset, data_dir=cfg.data_dir, size=cfg.data_size, seed=0
-    )
+        env=cfg.env, dataset=cfg.dataset, data_dir=cfg.data_dir, size=cfg.data_size, seed=0,
+        workers=cfg.threads,  # --threads 1 beside another job: one process, as training
+    )  # fmt: skip
     why, build = collect.stale(build) if ours else ("", build)
     if why:
         print(f"the {cfg.dataset} dataset for {cfg.env} in {cfg.data_dir} was built by another "

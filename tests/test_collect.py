@@ -6,6 +6,7 @@ import pytest
 import collect
 import data
 import envs
+import evaluate
 
 
 def test_collect_end_to_end_tiny(tmp_path):
@@ -49,6 +50,26 @@ def test_rollout_is_seeded_and_consistent(tmp_path):
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x.observations, y.observations)
     data.validate(a, "rollout")
+
+
+def test_rollout_does_not_depend_on_the_number_of_processes():
+    """Two worker processes roll out the same transitions, in the same order, as one; each
+    (actor, regime) is ``ROLLOUT_PARTS`` parts with seeds of their own, apart from the
+    evaluation's episode seeds."""
+    actor = collect.Actor(11, 3, hidden=16)
+    one = collect.rollout("hopper", [actor], [0.0, 5.0], 300, None, 4, seed=3, workers=1)
+    two = collect.rollout("hopper", [actor], [0.0, 5.0], 300, None, 4, seed=3, workers=2)
+    assert len(one) == len(two)
+    for x, y in zip(one, two, strict=True):
+        assert x.regime == y.regime
+        np.testing.assert_array_equal(x.observations, y.observations)
+        np.testing.assert_array_equal(x.actions, y.actions)
+        np.testing.assert_array_equal(x.truncations, y.truncations)
+    assert all(sum(len(e) for e in one if e.regime == r) == 300 for r in (0.0, 5.0))
+    assert [collect.share(301, k) for k in range(2)] == [151, 150]  # each part's steps
+    seeds = [collect.part_seeds(s, p) for s in range(3) for p in range(4)]
+    assert len({n for n, _ in seeds}) == len({r for _, r in seeds}) == 12
+    assert min(r for _, r in seeds) >= 2**40 > max(evaluate.episode_seeds(9, 600))
 
 
 def test_missing_policies_is_a_clear_error(tmp_path):
