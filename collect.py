@@ -483,7 +483,8 @@ def adroit_datasets(cfg: CollectConfig, wanted) -> dict[str, list[data.Episode]]
     demonstrations, half rollouts of a behaviour-cloning policy fitted to them. ``human``
     (door only): the human demonstrations."""
     spec = envs.get_spec(cfg.env)
-    episodes, w = max(1, cfg.size // spec.max_steps), worker_count(cfg)
+    episodes = max(1, cfg.size // spec.max_steps)  # cfg as build_datasets resolves it
+    w = cfg.workers
     expert = DapgPolicy.load(cfg.env, cfg.policy_dir)
     parts = {}
     if "expert" in wanted:
@@ -534,7 +535,7 @@ def build_datasets(cfg: CollectConfig) -> dict:
     """Roll out the committed policies and write the requested datasets."""
     spec = envs.get_spec(cfg.env)
     cfg = dataclasses.replace(cfg, size=cfg.size or default_size(cfg.env))
-    worker_count(cfg)  # a bad --workers fails before any work
+    cfg = dataclasses.replace(cfg, workers=worker_count(cfg))  # a bad --workers fails first
     names = DATASETS
     if cfg.env in envs.ADROIT:
         names = ADROIT_DATASETS if cfg.env == "door" else ADROIT_DATASETS[:2]
@@ -568,7 +569,7 @@ def build_datasets(cfg: CollectConfig) -> dict:
 
     def episodes_of(snapshot: str, steps: int, seed: int) -> list[data.Episode]:
         actor = load_actor(pdir / f"{snapshot}.pt")
-        return rollout(cfg.env, [actor], regimes, steps, None, n, seed, snapshot, worker_count(cfg))
+        return rollout(cfg.env, [actor], regimes, steps, None, n, seed, snapshot, cfg.workers)
 
     def medium_replay() -> list[data.Episode]:
         # NOTE(deviation): D4RL's medium-replay is the SAC replay buffer itself. We keep only
@@ -578,10 +579,8 @@ def build_datasets(cfg: CollectConfig) -> dict:
         upto = names[: names.index(medium) + 1]
         actors = [load_actor(pdir / f"{s}.pt") for s in upto]
         steps = max(1, per_regime // len(upto))
-        w = worker_count(cfg)
-        return rollout(
-            cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2, "medium-replay", w
-        )
+        return rollout(cfg.env, actors, regimes, steps, None, min(n, 8), cfg.seed + 2,
+                       "medium-replay", cfg.workers)  # fmt: skip
 
     half = per_regime // 2
     makers = {
