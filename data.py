@@ -23,6 +23,7 @@ Shapes: ``B`` batch, ``T = c + 2`` tokens per chunk, ``F`` token features, ``L``
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import pickle
@@ -434,7 +435,19 @@ def load_dataset(
     dataset: str, env: str, data_dir: str | Path = "data", size: int = DEFAULT_SIZE
 ) -> list[Episode]:
     """``medium`` etc. (ours, of ``size`` transitions), a Minari id under ``data_dir``, or a
-    ``.hdf5``/``.pkl`` path."""
+    ``.hdf5``/``.pkl`` path.
+
+    Read on a thread of its own: glibc's malloc gives a new thread an arena of its own, so the
+    tens of thousands of freed blocks a reader leaves between the episodes' arrays stay out of
+    the main thread's heap. There they made every later allocation search long free lists:
+    after a load on the main thread the planner decided 20-40 % slower (docs/benchmarks.md,
+    "A dataset load slowed every later allocation")."""
+    with concurrent.futures.ThreadPoolExecutor(1) as reader:
+        return reader.submit(read_dataset, dataset, env, data_dir, size).result()
+
+
+def read_dataset(dataset: str, env: str, data_dir: str | Path, size: int) -> list[Episode]:
+    """``load_dataset`` on the calling thread."""
     suffix = Path(dataset).suffix.lower()
     if suffix in (".hdf5", ".h5"):
         return load_hdf5(dataset)

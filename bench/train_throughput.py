@@ -48,8 +48,8 @@ class ThroughputConfig:
     compile: bool = True
     """torch.compile the losses (``train.py``'s default; ``--no-compile``: eager)."""
     bf16: bool = True
-    """Train under bf16 autocast (``train.py``'s default where bf16 is native,
-    ``config.native_bf16``; ``--no-bf16``: fp32)."""
+    """Train under bf16 autocast where bf16 is native (``config.native_bf16``), as
+    ``train.py``'s presets do; fp32 on a CPU that would emulate it; ``--no-bf16``: fp32."""
     repo: str = ""
     """Measure the code of this checkout instead (e.g. a worktree of an older commit)."""
     out: str = "bench/results/train_throughput.json"
@@ -111,6 +111,7 @@ def main(args: ThroughputConfig):
         # MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824 (glibc's switches)
         torch.set_num_threads(args.threads)
     base = config.preset_config(args.preset, args.env)
+    bf16 = args.bf16 and getattr(base, "bf16", False)  # (older commits: fp32 only)
     base.data_dir = str(Path(args.data_dir).resolve())
     episodes = config.load_episodes(base)
 
@@ -118,7 +119,7 @@ def main(args: ThroughputConfig):
         cfg = config.preset_config(args.preset, args.env)
         cfg.data_dir, cfg.ckpt_every = base.data_dir, 10**9
         # (an older commit's config has neither field: it trains fp32, eagerly)
-        cfg.bf16, cfg.compile = args.bf16, compile
+        cfg.bf16, cfg.compile = bf16, compile
         return cfg
 
     # FLOPs per step: a 10-step minus a 5-step run, per stage
@@ -137,7 +138,8 @@ def main(args: ThroughputConfig):
     mm = matmul_gflops()
     seconds, first = run_fit(train, fresh(), episodes, args.steps + args.warm, warm=args.warm)
     mm = (mm + matmul_gflops()) / 2
-    mm16 = matmul_gflops(dtype=torch.bfloat16)  # what AMX gives a bf16 matmul
+    # what AMX gives a bf16 matmul (none where bf16 is emulated: 200 of them take 13 s there)
+    mm16 = matmul_gflops(dtype=torch.bfloat16) if bf16 else None
     full = fresh()
     rows = {}
     for name, s_cfg in (("rqvae", full.stage1), ("prior", full.stage2)):
@@ -151,7 +153,7 @@ def main(args: ThroughputConfig):
             "projected_stage_min": (s_cfg.steps * per_step + first[name]) / 60,
             "preset_steps": s_cfg.steps,
         }
-    result = {"repo": str(root), "env": args.env, "preset": args.preset, "bf16": args.bf16,
+    result = {"repo": str(root), "env": args.env, "preset": args.preset, "bf16": bf16,
               "compile": args.compile, "warm": args.warm,
               "threads": args.threads, "steps": args.steps, "matmul_gflops": mm,
               "matmul_gflops_bf16": mm16,
@@ -166,9 +168,9 @@ def main(args: ThroughputConfig):
         pass
     print(
         f"{root} ({result.get('commit', '?')}), {args.env} {args.preset}, "
-        f"{args.threads} thread(s){', bf16 autocast' if args.bf16 else ''}"
+        f"{args.threads} thread(s){', bf16 autocast' if bf16 else ''}"
         f"{', compiled' if args.compile else ''}; plain 2048x128x384 "
-        f"matmul {mm:.0f} GFLOP/s (bf16: {mm16:.0f})"
+        f"matmul {mm:.0f} GFLOP/s" + (f" (bf16: {mm16:.0f})" if mm16 else "")
     )
     print(f"| stage | steps/s | chunks/s | GFLOP/step | GFLOP/s | first {args.warm} steps (s) | "
           "stage at preset steps (min) |\n|---|---|---|---|---|---|---|")  # fmt: skip

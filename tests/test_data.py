@@ -1,5 +1,6 @@
 import json
 import pickle
+import threading
 
 import h5py
 import numpy as np
@@ -64,6 +65,24 @@ def test_minari_round_trip(tmp_path):
 def test_minari_missing_names_the_fix(tmp_path):
     with pytest.raises(FileNotFoundError, match="collect.py"):
         data.load_dataset("medium", "hopper", tmp_path)
+
+
+def test_load_dataset_reads_on_a_thread_of_its_own(tmp_path, monkeypatch):
+    """The reader runs off the main thread (so its freed blocks stay out of the main thread's
+    malloc arena), and its episodes and errors come back unchanged."""
+    eps, threads = make_episodes(), []
+
+    def read(*args):
+        threads.append(threading.current_thread())
+        return data_read(*args)
+
+    data_read = data.read_dataset
+    data.write_minari(data.local_id("toy", "medium"), eps, tmp_path)
+    monkeypatch.setattr(data, "read_dataset", read)
+    assert_same(eps, data.load_dataset("medium", "toy", tmp_path))
+    assert len(threads) == 1 and threads[0] is not threading.main_thread()
+    with pytest.raises(FileNotFoundError, match="collect.py"):
+        data.load_dataset("medium", "hopper", tmp_path / "none")
 
 
 def test_hdf5_round_trip_and_errors(tmp_path):
