@@ -440,7 +440,7 @@ def load_dataset(
     Read on a thread of its own: glibc's malloc gives a new thread an arena of its own, so the
     tens of thousands of freed blocks a reader leaves between the episodes' arrays stay out of
     the main thread's heap. There they made every later allocation search long free lists:
-    after a load on the main thread the planner decided 20-40 % slower (docs/benchmarks.md,
+    after a load on the main thread the planner decided 15-45 % slower (docs/benchmarks.md,
     "A dataset load slowed every later allocation")."""
     with concurrent.futures.ThreadPoolExecutor(1) as reader:
         return reader.submit(read_dataset, dataset, env, data_dir, size).result()
