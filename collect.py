@@ -483,8 +483,8 @@ def adroit_datasets(cfg: CollectConfig, wanted) -> dict[str, list[data.Episode]]
     demonstrations, half rollouts of a behaviour-cloning policy fitted to them. ``human``
     (door only): the human demonstrations."""
     spec = envs.get_spec(cfg.env)
-    episodes = max(1, cfg.size // spec.max_steps)  # cfg as build_datasets resolves it
-    w = cfg.workers
+    episodes = max(1, cfg.size // spec.max_steps)
+    w = cfg.workers  # as build_datasets resolved it (worker_count)
     expert = DapgPolicy.load(cfg.env, cfg.policy_dir)
     parts = {}
     if "expert" in wanted:

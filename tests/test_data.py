@@ -70,13 +70,12 @@ def test_minari_missing_names_the_fix(tmp_path):
 def test_load_dataset_reads_on_a_thread_of_its_own(tmp_path, monkeypatch):
     """The reader runs off the main thread (so its freed blocks stay out of the main thread's
     malloc arena), and its episodes and errors come back unchanged."""
-    eps, threads = make_episodes(), []
+    eps, threads, data_read = make_episodes(), [], data.read_dataset
 
     def read(*args):
         threads.append(threading.current_thread())
         return data_read(*args)
 
-    data_read = data.read_dataset
     data.write_minari(data.local_id("toy", "medium"), eps, tmp_path)
     monkeypatch.setattr(data, "read_dataset", read)
     assert_same(eps, data.load_dataset("medium", "toy", tmp_path))
