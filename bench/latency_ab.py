@@ -3,6 +3,7 @@
     python bench/latency_ab.py --base 66d8220 [--repeats 120] [--threads 1]
     python bench/latency_ab.py --base 66d8220 --checkpoint runs/<run> --repeats 120
     python bench/latency_ab.py --base 66d8220 --roots 9 --repeats 40     # batched, as evaluate.py
+    python bench/latency_ab.py --base 2c0e9c6 --repeats 60   # the planner when issue 20 was filed
 
 On a shared VM the speed of one core drifts by 1.5x within minutes (other guests' load:
 ``steal`` in ``/proc/stat``), so two versions timed one after the other differ by whichever
@@ -31,6 +32,9 @@ import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
+# numba loads its compiled search loops' cache by module name ("mcts") at the first call,
+# after load() has taken both versions' folders off the path: this one stays findable
+sys.path.append(str(ROOT))
 MODULES = ("latency", "mcts", "prior", "rqvae", "data", "config", "envs", "collect", "synthetic",
            "evaluate")  # fmt: skip
 
@@ -114,7 +118,8 @@ def main(args: ABConfig):
         def decide(i):
             obs, ctx, pad, _, seen = nodes[i % len(nodes)]
             gens = [torch.Generator().manual_seed(i * len(obs) + r) for r in range(len(obs))]
-            chosen[j][i] = mcts.plan(model, obs, ctx, pad, cfg, gens, seen).stack
+            more = () if seen is None else (seen,)  # (planners before ``seen`` take none)
+            chosen[j][i] = mcts.plan(model, obs, ctx, pad, cfg, gens, *more).stack
 
         return decide
 

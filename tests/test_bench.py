@@ -465,6 +465,27 @@ def test_latency_ab_times_a_trained_run_as_a_script(tiny_run, tmp_path):
     assert saved["roots"] == 2 and "R = 2" in r.stdout
 
 
+ISSUE_20_PLANNER = "2c0e9c6"
+"""The planner when the decision-latency target (25 ms, "today about 50") was set."""
+
+
+def test_latency_ab_times_the_planner_the_target_was_set_against(tmp_path):
+    """``python bench/latency_ab.py --base 2c0e9c6``: the old planner (no ``seen`` argument,
+    its numba loops cached under the name ``mcts``) decides beside today's, the same random
+    models in both, and both choose the same stacks: the speed-up README reports is one of the
+    same decisions."""
+    need_git()
+    rev = f"{ISSUE_20_PLANNER}^{{commit}}"
+    if subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", rev]).returncode:
+        pytest.skip(f"{ISSUE_20_PLANNER} is not in this clone's history")
+    r = subprocess.run([sys.executable, "bench/latency_ab.py", "--base", ISSUE_20_PLANNER,
+                        "--repeats", "2", "--out", str(tmp_path)],
+                       cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    saved = json.loads((tmp_path / "latency_ab.json").read_text())
+    assert saved["base"] == ISSUE_20_PLANNER and saved["same_decisions"] == 1.0
+
+
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
     """``bench/paired.py``: the per-episode differences of two columns on the same episodes,
     per set and pooled; columns on other episodes, or a set not evaluated, are refused."""
