@@ -483,7 +483,11 @@ def test_latency_ab_times_the_planner_the_target_was_set_against(tmp_path):
                        cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 0, r.stderr
     saved = json.loads((tmp_path / "latency_ab.json").read_text())
-    assert saved["base"] == ISSUE_20_PLANNER and saved["same_decisions"] == 1.0
+    assert saved["base"] == ISSUE_20_PLANNER
+    assert saved["same_decisions"] == 1.0, (
+        f"today's planner no longer decides as {ISSUE_20_PLANNER}'s on the random cpu models: "
+        "README's latency comparison with it is out of date (re-measure it, or drop it)"
+    )
 
 
 def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
