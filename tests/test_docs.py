@@ -1,0 +1,66 @@
+"""The repo's Markdown links resolve: every relative link names a file that exists and, with a
+``#fragment``, a heading of that file (GitHub's anchor of it), so renaming a section or moving
+a result folder cannot silently break README's pointers into docs/ and bench/results/."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation but ``-`` and ``_`` dropped,
+    spaces as hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def anchors(path: Path) -> set[str]:
+    out, fence = set(), False
+    for line in path.read_text().splitlines():
+        fence ^= line.startswith("```")
+        if not fence and line.startswith("#"):
+            out.add(anchor(line.lstrip("#")))
+    return out
+
+
+def broken_links(md: Path, root: Path = ROOT) -> list[str]:
+    """The relative links of one Markdown file that do not resolve, each with the reason."""
+    bad = []
+    for target in LINK.findall(md.read_text()):
+        if target.startswith(("http://", "https://", "mailto:")):
+            continue
+        file, _, frag = target.partition("#")
+        dest = md.parent / file if file else md
+        if not dest.exists():
+            bad.append(f"{md.relative_to(root)}: {target} (no such file)")
+        elif frag and dest.suffix == ".md" and frag not in anchors(dest):
+            bad.append(f"{md.relative_to(root)}: {target} (no heading with that anchor)")
+    return bad
+
+
+def markdown_files() -> list[Path]:
+    skip = ("runs", "data", "logs", ".git")
+    return [p for p in sorted(ROOT.rglob("*.md")) if p.relative_to(ROOT).parts[0] not in skip]
+
+
+def test_every_relative_link_resolves():
+    files = markdown_files()
+    assert ROOT / "README.md" in files and ROOT / "docs" / "results.md" in files
+    bad = [b for md in files for b in broken_links(md)]
+    assert not bad, "broken links (fix the link or the heading):\n" + "\n".join(bad)
+
+
+def test_a_renamed_heading_or_a_missing_file_is_caught(tmp_path):
+    (tmp_path / "a.md").write_text(
+        "# Where the agent loses `bench/oracle_check.py`\n```\n# not a heading\n```\n"
+    )
+    md = tmp_path / "b.md"
+    md.write_text(
+        "[ok](a.md#where-the-agent-loses-benchoracle_checkpy) [gone](a.md#not-a-heading) "
+        "[no file](c.md) [web](https://example.org/x#y) [self](#top)\n# Top\n"
+    )
+    assert broken_links(md, tmp_path) == [
+        "b.md: a.md#not-a-heading (no heading with that anchor)",
+        "b.md: c.md (no such file)",
+    ]
