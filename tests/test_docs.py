@@ -2,6 +2,7 @@
 ``#fragment``, a heading of that file (GitHub's anchor of it), so renaming a section or moving
 a result folder cannot silently break README's pointers into docs/ and bench/results/."""
 
+import functools
 import re
 from pathlib import Path
 
@@ -15,6 +16,7 @@ def anchor(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
 
 
+@functools.cache  # README links into docs/results.md dozens of times
 def anchors(path: Path) -> set[str]:
     out, fence = set(), False
     for line in path.read_text().splitlines():
@@ -40,8 +42,12 @@ def broken_links(md: Path, root: Path = ROOT) -> list[str]:
 
 
 def markdown_files() -> list[Path]:
-    skip = ("runs", "data", "logs", ".git")
-    return [p for p in sorted(ROOT.rglob("*.md")) if p.relative_to(ROOT).parts[0] not in skip]
+    """The repo's own Markdown: not what runs write (runs/, data/, logs/) nor hidden caches,
+    whose folders are not walked at all."""
+    top = [p for p in ROOT.iterdir() if p.name not in ("runs", "data", "logs")]
+    top = [p for p in top if not p.name.startswith(".")]
+    files = [p for p in top if p.suffix == ".md"]
+    return sorted(files + [f for d in top if d.is_dir() for f in d.rglob("*.md")])
 
 
 def test_every_relative_link_resolves():
