@@ -134,7 +134,7 @@ class TrainConfig:
     """c (paper: 6), for the RQ-VAE and the prior; changing it trains a new model."""
     gamma: float = 0.99
     """Discount of the returns in the tokens and of the planner's backup (paper: 0.99; the
-    ``cpu`` preset on Hopper: ``MUJOCO_CPU_GAMMA``)."""
+    ``cpu`` preset on Hopper: ``MUJOCO_CPU_GAMMA``, per dataset)."""
     absorbing: bool = False
     """Terminations are absorbing: the token after a fall is a training target with zero
     return (DESIGN.md "Terminations are absorbing"). Off by default: on Hopper medium it
@@ -202,17 +202,24 @@ ADROIT_CPU_LAYERS = 4
 ``cpu`` preset keeps 2). On pen expert, three seeds, over 2 layers: +3.8 +- 4.4 on the table's
 50 episodes and +9.0 +- 3.9 on a fresh set, +6.4 +- 2.9 over both (docs/adroit.md), at 1.4
 times the training time."""
-MUJOCO_CPU_GAMMA = {"hopper": 0.995}
-"""Discount of the ``cpu`` preset where it is not the paper's 0.99. NOTE(deviation): the
-paper's table gives 0.99. The planner scores a candidate by its decoded ``G^(L) + gamma^L
-G(next)``, and at 0.99 the data's return-to-go G weighs the next ~100 steps: a fall 200 steps
-ahead hardly shows in it, and Hopper medium's agents fall after ~330. At 0.995 (~200 steps) on
-Hopper medium, two seeds, 60 paired episodes each on the validation set (``--eval.seed 2``):
-I-TAP +29.6 / +19.1 over 0.99 of the same seeds, H = 0 (which reads no value) level; Hopper
-medium-expert 89.0 against 62.0 (docs/results.md, "The discount"). Walker2d keeps 0.99: on
+MUJOCO_CPU_GAMMA = {"hopper": 0.998}
+"""Discount of the ``cpu`` preset where it is not the paper's 0.99 (per dataset where
+``MUJOCO_CPU_GAMMA_BY_DATA`` says so). NOTE(deviation): the paper's table gives 0.99. The
+planner scores a candidate by its decoded ``G^(L) + gamma^L G(next)``, and at 0.99 the data's
+return-to-go G weighs the next ~100 steps: a fall 200 steps ahead hardly shows in it, and
+Hopper medium's agents fall after ~330. At 0.995 (~200 steps) on Hopper medium, two seeds, 60
+paired episodes each on the validation set (``--eval.seed 2``): I-TAP +29.6 / +19.1 over 0.99
+of the same seeds, H = 0 (which reads no value) level; Hopper medium-expert 89.0 against 62.0.
+At 0.998 (~500 steps) over 0.995, the same validation set, two seeds each: Hopper medium +7.6
++- 1.4, medium-replay +18.5 +- 7.4 (docs/results.md, "The discount"). Walker2d keeps 0.99: on
 its medium-expert data 0.99 scored +9.1 +- 2.4 over 0.995 (two seeds, the same validation set;
 docs/results.md, "Medium-expert at the discount 0.995"). Adroit's episodes are 100-200 steps
-long and keep 0.99 too."""
+long and keep 0.99 too. Other data of the env (``--dataset FILE``) takes the env's value."""
+MUJOCO_CPU_GAMMA_BY_DATA = {("hopper", "medium-expert"): 0.995}
+"""The ``cpu`` preset's discount for one (env, dataset) where it differs from the env's. Hopper
+medium-expert keeps 0.995: 0.998 scored -4.0 +- 4.6 / -13.3 +- 4.4 below it on the validation
+set (two seeds, 40 paired episodes each; its episodes fell more often: 48 / 55 % against 30 / 25
+%)."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
@@ -267,7 +274,9 @@ def preset_config(preset: str, env: str, dataset: str | None = None) -> TrainCon
         cfg.rqvae = dataclasses.replace(cfg.rqvae, **size)
         cfg.prior = dataclasses.replace(cfg.prior, **size)
     elif preset == "cpu":
-        cfg.gamma = MUJOCO_CPU_GAMMA.get(env, cfg.gamma)
+        cfg.gamma = MUJOCO_CPU_GAMMA_BY_DATA.get(
+            (env, dataset), MUJOCO_CPU_GAMMA.get(env, cfg.gamma)
+        )
     return sync(cfg)
 
 

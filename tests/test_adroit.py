@@ -117,9 +117,14 @@ def test_adroit_presets_plan_over_distinct_completions(preset, dataset):
     assert cfg.planner.prior_weight == 0.0
     assert hopper.planner.prior_weight == (1.0 if preset == "cpu" else 0.0)
     # the paper's discount on Adroit, on Walker2d and with the paper preset; a longer one on
-    # Hopper cpu
+    # Hopper cpu, per dataset (and the env's for a file of other data)
     assert cfg.gamma == cfg.planner.gamma == 0.99
-    assert hopper.gamma == hopper.planner.gamma == (0.995 if preset == "cpu" else 0.99)
+    assert hopper.gamma == hopper.planner.gamma == (0.998 if preset == "cpu" else 0.99)
+    for dataset, gamma in [("medium-replay", 0.998), ("medium-expert", 0.995), ("x.hdf5", 0.998)]:
+        other = config.preset_config(preset, "hopper", dataset)
+        assert other.gamma == other.planner.gamma == (gamma if preset == "cpu" else 0.99)
+    parsed = train.parse(["--env", "hopper", "--dataset", "medium-expert", "--preset", preset])
+    assert parsed.gamma == parsed.planner.gamma == (0.995 if preset == "cpu" else 0.99)
     walker = config.preset_config(preset, "walker2d")
     assert walker.gamma == walker.planner.gamma == 0.99
     # J = 4 completions of distinct depth-1 codes: 64 root candidates, kappa keeps 7 of them

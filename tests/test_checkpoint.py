@@ -24,7 +24,7 @@ def test_the_shipped_model_is_the_default_and_plans_a_decision(monkeypatch, caps
         f"{SHIPPED}/config.json lacks settings added since it was exported ({printed.strip()}); "
         "write it anew: config.save_config(config.load_config(run), run), run = that folder"
     )
-    monkeypatch.setattr(config, "cpu_has_bf16", lambda: True)  # it was trained on one (AMX)
+    monkeypatch.setattr(config, "cpu_has_bf16", lambda: False)  # trained in fp32 (AVX2 VM)
     default = train.parse(["--env", "hopper"])
     for k in train.MODEL_FIELDS:
         assert getattr(run.cfg, k) == getattr(default, k), (
