@@ -217,9 +217,9 @@ docs/results.md, "Medium-expert at the discount 0.995"). Adroit's episodes are 1
 long and keep 0.99 too. Other data of the env (``--dataset FILE``) takes the env's value."""
 MUJOCO_CPU_GAMMA_BY_DATA = {("hopper", "medium-expert"): 0.995}
 """The ``cpu`` preset's discount for one (env, dataset) where it differs from the env's. Hopper
-medium-expert keeps 0.995: 0.998 scored -4.0 +- 4.6 / -13.3 +- 4.4 below it on the validation
-set (two seeds, 40 paired episodes each; its episodes fell more often: 48 / 55 % against 30 / 25
-%)."""
+medium-expert keeps 0.995: on the validation set 0.998 - 0.995 was -4.0 +- 4.6 and -13.3 +-
+4.4 (two seeds, 40 paired episodes each), and more of its episodes fell (48 and 55 percent
+against 30 and 25)."""
 ADROIT_EPISODES = 50
 """Evaluation episodes of an Adroit run (one regime; a pen episode either reaches the goal or
 not, so 5 resolve nothing). The same episodes as ``bench/tables.py adroit``, which reuses them."""
