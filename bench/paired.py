@@ -67,6 +67,9 @@ class PairedConfig:
     here (.png), beside those of the tables in ``--plot-with``."""
     plot_with: tuple[str, ...] = ()
     """Earlier ``--runs`` tables (JSON written by ``--out``) drawn in the same plot."""
+    labels: tuple[str, ...] = ()
+    """With ``--plot``: the legend's names of the series, the ``--plot-with`` tables' first and
+    this table's last (default: each table's columns, with its runs' experiment name)."""
     runs: tuple[str, ...] = ()
     """Run folders (e.g. training seeds): ``a`` / ``b`` are then settings of each, paired
     within each run, then averaged over the runs (at least two)."""
@@ -179,10 +182,11 @@ def seed_of(name: str) -> str:
     return name_parts(name)[1]
 
 
-def plot_runs(tables: list[dict], out) -> None:
+def plot_runs(tables: list[dict], out, labels: tuple[str, ...] = ()) -> list[str]:
     """Each ``--runs`` table's per-run paired difference (± SE over its episodes) and its mean
-    over runs (± SE over runs), one series per table, the runs side by side by training seed
-    (so that two training commands' runs of the same seeds line up)."""
+    over runs (± SE over runs), one series per table named by ``labels`` (or by its columns),
+    the runs side by side by training seed (so that two training commands' runs of the same
+    seeds line up). -> the legend's names."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,14 +198,13 @@ def plot_runs(tables: list[dict], out) -> None:
     names = seeds + ["over runs"]
     fig, ax = plt.subplots(figsize=(1.2 * len(names) + 2, 3.6))
     width = 0.8 / len(tables)
-    for i, (t, rows) in enumerate(zip(tables, by_seed)):
+    legend = list(labels) or [series_label(t, len(tables)) for t in tables]
+    for i, (rows, label) in enumerate(zip(by_seed, legend)):
         at = [j for j, n in enumerate(names) if n in rows]
         x = np.array(at) + (i - (len(tables) - 1) / 2) * width
-        exps = {name_parts(k)[0] for k in t["rows"]} - {""}
-        what = f"{exps.pop()}: " if len(exps) == 1 and len(tables) > 1 else ""
         ax.errorbar(x, [rows[names[j]]["diff"] for j in at],
                     [rows[names[j]]["diff_se"] for j in at], fmt="o", capsize=3,
-                    label=f"{what}{t['a']} − {t['b']}")  # fmt: skip
+                    label=label)  # fmt: skip
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xticks(np.arange(len(names)), names)
     ax.set_xlabel("run (training seed)")
@@ -213,6 +216,15 @@ def plot_runs(tables: list[dict], out) -> None:
     fig.savefig(tmp, dpi=120)
     plt.close(fig)
     tmp.replace(out)
+    return legend
+
+
+def series_label(table: dict, n_tables: int) -> str:
+    """A plotted table's default name: its columns, after its runs' experiment name when they
+    share one and the plot has other tables."""
+    exps = {name_parts(k)[0] for k in table["rows"]} - {""}
+    what = f"{exps.pop()}: " if len(exps) == 1 and n_tables > 1 else ""
+    return f"{what}{table['a']} − {table['b']}"
 
 
 def main(cfg: PairedConfig) -> dict:
@@ -224,6 +236,10 @@ def main(cfg: PairedConfig) -> dict:
         if path and Path(path).suffix != suffix:
             raise ValueError(f"{flag} {path}: the file is written as {suffix}; name it so "
                              f"(e.g. {Path(path).with_suffix(suffix)})")  # fmt: skip
+    if cfg.labels and len(cfg.labels) != len(cfg.plot_with) + 1:
+        raise ValueError(f"--labels names {len(cfg.labels)} series, the plot has "
+                         f"{len(cfg.plot_with) + 1} (the --plot-with tables, then this one): "
+                         "give one label each")  # fmt: skip
     table = over_runs(cfg) if cfg.runs else paired_table(cfg)
     print(markdown(table))
     if cfg.out:
@@ -231,7 +247,7 @@ def main(cfg: PairedConfig) -> dict:
         data.atomic_write_text(cfg.out, json.dumps(table, indent=1))
     if cfg.plot:
         others = [json.loads(Path(f).read_text()) for f in cfg.plot_with]
-        plot_runs([*others, table], cfg.plot)
+        plot_runs([*others, table], cfg.plot, cfg.labels)
         print(f"wrote {cfg.plot}")
     return table
 

@@ -587,8 +587,17 @@ def test_paired_pools_per_episode_differences_over_sets(tmp_path, capsys):
         "b": "y",
         "rows": {"runs/hopper__old__0__8": row, "runs/hopper__old__1__8": row, "over runs": row},
     }
-    paired.plot_runs([first, other], tmp_path / "by-seed.png")  # seed 0 only in one of them
+    legend = paired.plot_runs([first, other], tmp_path / "by-seed.png")  # seed 0 in one only
     assert (tmp_path / "by-seed.png").stat().st_size > 0
+    assert legend == ["new: x − y", "old: x − y"]
+    assert paired.plot_runs([first, other], tmp_path / "l.png", ("0.998", "0.995")) == [
+        "0.998",
+        "0.995",
+    ]
+    with pytest.raises(ValueError, match="--labels names 1 series, the plot has 2"):
+        paired.main(paired.PairedConfig(a="tree_depth=3", b="bc", compare=compare, runs=both,
+                                        plot=str(png), plot_with=(str(saved),),
+                                        labels=("x",)))  # fmt: skip
     with pytest.raises(ValueError, match="--plot draws a --runs table"):
         paired.main(dataclasses.replace(cfg, plot=str(png)))
     with pytest.raises(ValueError, match="settings of each"):
