@@ -70,3 +70,35 @@ def test_a_renamed_heading_or_a_missing_file_is_caught(tmp_path):
         "b.md: a.md#not-a-heading (no heading with that anchor)",
         "b.md: c.md (no such file)",
     ]
+
+
+def deviation_files(root: Path = ROOT) -> set[str]:
+    """The modules (paths relative to ``root``: the top level and ``bench/``) with a
+    ``NOTE(deviation)``; tests, runs and data are not walked."""
+    files = [*root.glob("*.py"), *root.glob("bench/*.py")]
+    return {str(p.relative_to(root)) for p in files if "NOTE(deviation)" in p.read_text()}
+
+
+def unlisted_deviations(root: Path = ROOT) -> list[str]:
+    """Modules with a ``NOTE(deviation)`` that README's "Deviations from the paper" (the list
+    of every one of them) does not name."""
+    text = (root / "README.md").read_text()
+    section = text.partition("\n## Deviations from the paper\n")[2].partition("\n## ")[0]
+    return sorted(f for f in deviation_files(root) if f"`{f}`" not in section)
+
+
+def test_every_deviation_module_is_in_the_readme_list():
+    assert {"mcts.py", "config.py", "rqvae.py"} <= deviation_files()
+    missing = unlisted_deviations()
+    assert not missing, f"README 'Deviations from the paper' does not name {missing}"
+
+
+def test_an_unlisted_deviation_is_caught(tmp_path):
+    (tmp_path / "a.py").write_text("x = 1  # NOTE(deviation): listed\n")
+    (tmp_path / "b.py").write_text("y = 2  # NOTE(deviation): not listed\n")
+    (tmp_path / "tests").mkdir()
+    (tmp_path / "tests" / "t.py").write_text("# NOTE(deviation) in a test: ignored\n")
+    (tmp_path / "README.md").write_text(
+        "# R\n`b.py` here is outside.\n## Deviations from the paper\n* `a.py` — x\n## More\n"
+    )
+    assert unlisted_deviations(tmp_path) == ["b.py"]
