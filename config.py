@@ -213,7 +213,9 @@ of the same seeds, H = 0 (which reads no value) level; Hopper medium-expert 89.0
 At 0.998 (~500 steps) over 0.995, the same validation set, two seeds each: Hopper medium +7.6
 +- 1.4, medium-replay +18.5 +- 7.4 (docs/results.md, "The discount"). Walker2d keeps 0.99: on
 its medium-expert data 0.99 scored +9.1 +- 2.4 over 0.995 (two seeds, the same validation set;
-docs/results.md, "Medium-expert at the discount 0.995"). Adroit's episodes are 100-200 steps
+docs/results.md, "Medium-expert at the discount 0.995"), and on medium / medium-replay 0.995
+changed nothing (-0.5 +- 0.5 / +0.2 +- 0.5, two seeds; docs/results.md, "Walker2d medium and
+medium-replay"). Adroit's episodes are 100-200 steps
 long and keep 0.99 too. Other data of the env (``--dataset FILE``) takes the env's value."""
 MUJOCO_CPU_GAMMA_BY_DATA = {("hopper", "medium-expert"): 0.995}
 """The ``cpu`` preset's discount for one (env, dataset) where it differs from the env's. Hopper
