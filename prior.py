@@ -435,7 +435,7 @@ class Prior(nn.Module):
         """h ``(N', w)`` predicting the next stack (position c+1) given the current stack
         ``cur`` ``(N', D)`` and observation ``obs`` ``(N', obs_dim)``, from the cache of a
         ``context_state`` of N rows: ``N' = N * g`` rows, row i continuing context ``i // g``
-        (the g candidates of a node share its cache, never copied)."""
+        (the g candidates of a node share its cache: ``rqvae.prefix_attention``)."""
         c = self.cfg.context_len
         pad = torch.zeros(cur.shape[0], 1, dtype=torch.bool, device=cur.device)
         h, _ = self.trunk_states(cur.unsqueeze(1), pad, obs, cache, start=c, first=False)

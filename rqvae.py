@@ -348,32 +348,30 @@ def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
     q / k / v ``(B, nh, T, hs)`` the new positions; ``prefix`` the cache of the positions
     before them, a list of segments ``(k_s, v_s)`` ``(B_s, nh, T_s, hs)`` in position order,
     where ``B_s`` divides B and row b reads row ``b // (B / B_s)`` of the segment: the
-    candidates of one tree node are consecutive rows, so they share the node's context by
-    broadcasting instead of each holding a copy of its keys and values. -> ``(B, nh, T, hs)``.
+    candidates of one tree node are consecutive rows, so the cache holds the node's context
+    once. -> ``(B, nh, T, hs)``.
+
+    The segments are copied out to all B rows beside the new keys and the whole runs as one
+    fused ``scaled_dot_product_attention``: at the planner's sizes (a few keys a row, up to
+    some thousand rows) the copy is small and one fused call beats the per-segment products
+    a shared cache would need (``bench/latency_ab.py``: 2-3 ms a decision).
     """
-    B, nh, T, hs = q.shape
-    q = q * hs**-0.5
-    groups = []
-    for pk, _ in prefix:
+    B, T = q.shape[0], q.shape[2]
+    keys, values = [], []
+    for pk, pv in prefix:
         if B % pk.shape[0]:
             raise ValueError(f"a cache of {pk.shape[0]} rows cannot serve {B} rows")
-        groups.append(B // pk.shape[0])
-    own_scores = q @ k.transpose(-2, -1)
-    if own is not None or T > 1:  # (a single new position attends to itself)
+        g = B // pk.shape[0]
+        keys.append(pk.repeat_interleave(g, 0) if g > 1 else pk)
+        values.append(pv.repeat_interleave(g, 0) if g > 1 else pv)
+    k, v = torch.cat([*keys, k], 2), torch.cat([*values, v], 2)
+    mask = None  # a single new position attends to every key
+    if own is not None or T > 1:
         if own is None:
             own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
-        own_scores = own_scores.masked_fill(~own, float("-inf"))
-    scores = [
-        torch.einsum("bgnth,bnsh->bgnts", q.reshape(-1, g, nh, T, hs), pk).reshape(B, nh, T, -1)
-        for g, (pk, _) in zip(groups, prefix)
-    ] + [own_scores]
-    att = torch.cat(scores, -1).softmax(-1).split([s.shape[-1] for s in scores], -1)
-    y = att[-1] @ v
-    for a, g, (_, pv) in zip(att, groups, prefix):
-        y = y + torch.einsum("bgnts,bnsh->bgnth", a.reshape(-1, g, nh, T, a.shape[-1]), pv).reshape(
-            B, nh, T, hs
-        )
-    return y
+        seen = torch.ones(T, k.shape[2] - T, dtype=torch.bool, device=q.device)
+        mask = torch.cat([seen, own], 1)
+    return F.scaled_dot_product_attention(q, k, v, mask)
 
 
 class CausalTransformer(nn.Module):

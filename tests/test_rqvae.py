@@ -211,19 +211,27 @@ def test_planner_api_and_checkpoint_round_trip(sampler):
 
 
 def test_prefix_attention_shares_a_cache_among_groups_of_rows():
-    """The planner's candidates read their node's cache by broadcasting: the same numbers as
-    copying the cache to every row and attending with the usual causal mask."""
+    """The planner's candidates read their node's cache: row b attends to row b // g of each
+    cached segment and to its own new keys (causally, or as ``own`` says) -- the softmax
+    written out row by row, head by head."""
     torch.manual_seed(0)
-    B, nh, T, hs = 12, 2, 2, 8
+    B, nh, T, hs = 12, 2, 3, 8
     q, k, v = (torch.randn(B, nh, T, hs) for _ in range(3))
     prefix = [(torch.randn(3, nh, 4, hs), torch.randn(3, nh, 4, hs)),  # 4 rows per cache row
               (torch.randn(6, nh, 1, hs), torch.randn(6, nh, 1, hs))]  # fmt: skip
-    copied = [(pk.repeat_interleave(B // len(pk), 0), pv.repeat_interleave(B // len(pv), 0))
-              for pk, pv in prefix]  # fmt: skip
-    K = torch.cat([c[0] for c in copied] + [k], 2)
-    V = torch.cat([c[1] for c in copied] + [v], 2)
-    mask = torch.arange(5 + T) <= 5 + torch.arange(T)[:, None]  # prefix + causal
-    ref = torch.nn.functional.scaled_dot_product_attention(q, K, V, mask)
-    torch.testing.assert_close(rqvae.prefix_attention(q, k, v, prefix), ref)
+    branches = torch.eye(T, dtype=torch.bool)
+    branches[:, 0] = True  # a candidate and two continuations, each reading it and itself
+    for own in (None, branches):
+        allowed = torch.ones(T, T, dtype=torch.bool).tril() if own is None else own
+        ref = torch.zeros(B, nh, T, hs)
+        for b in range(B):
+            K = torch.cat([pk[b // (B // len(pk))] for pk, _ in prefix] + [k[b]], 1)
+            V = torch.cat([pv[b // (B // len(pv))] for _, pv in prefix] + [v[b]], 1)
+            for n in range(nh):
+                for t in range(T):
+                    keep = torch.cat([torch.ones(5, dtype=torch.bool), allowed[t]])
+                    w = torch.softmax((K[n][keep] @ q[b, n, t]) / hs**0.5, 0)
+                    ref[b, n, t] = w @ V[n][keep]
+        torch.testing.assert_close(rqvae.prefix_attention(q, k, v, prefix, own), ref)
     with pytest.raises(ValueError, match="cannot serve"):
         rqvae.prefix_attention(q, k, v, [(torch.randn(5, nh, 4, hs),) * 2])
