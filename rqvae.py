@@ -289,6 +289,11 @@ def attention(q, k, v, mask=None, dropout_p: float = 0.0) -> torch.Tensor:
     T, S = q.shape[-2], k.shape[-2]
     if mask is None:
         mask = torch.ones(T, S, dtype=torch.bool, device=q.device).tril()
+    return three_op_attention(q, k, v, mask, dropout_p)
+
+
+def three_op_attention(q, k, v, mask, dropout_p: float = 0.0) -> torch.Tensor:
+    """``attention`` written out: scores, masked softmax, weighted sum (mask as there)."""
     att = (q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5
     att = att.masked_fill(~mask, float("-inf")).softmax(-1)
     return F.dropout(att, dropout_p) @ v
@@ -351,10 +356,12 @@ def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
     candidates of one tree node are consecutive rows, so the cache holds the node's context
     once. -> ``(B, nh, T, hs)``.
 
-    The segments are copied out to all B rows beside the new keys and the whole runs as one
-    fused ``scaled_dot_product_attention``: at the planner's sizes (a few keys a row, up to
-    some thousand rows) the copy is small and one fused call beats the per-segment products
-    a shared cache would need (``bench/latency_ab.py``: 2-3 ms a decision).
+    The segments are copied out to all B rows beside the new keys and attended in one call:
+    at the planner's sizes (a few keys a row, up to some thousand rows) the copy is small and
+    one call beats the per-segment products a shared cache would need (``bench/latency_ab.py``:
+    2-3 ms a decision). One new position a row runs torch's fused kernel; several (a
+    candidate and its outcomes, masked) the three-op formula, faster there at these short
+    rows (docs/benchmarks.md "Decision latency").
     """
     B, T = q.shape[0], q.shape[2]
     keys, values = [], []
@@ -371,7 +378,9 @@ def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
             own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
         seen = torch.ones(T, k.shape[2] - T, dtype=torch.bool, device=q.device)
         mask = torch.cat([seen, own], 1)
-    return F.scaled_dot_product_attention(q, k, v, mask)
+    if mask is None:
+        return F.scaled_dot_product_attention(q, k, v)
+    return three_op_attention(q, k, v, mask)
 
 
 class CausalTransformer(nn.Module):

@@ -216,12 +216,13 @@ def test_prefix_attention_shares_a_cache_among_groups_of_rows():
     written out row by row, head by head."""
     torch.manual_seed(0)
     B, nh, T, hs = 12, 2, 3, 8
-    q, k, v = (torch.randn(B, nh, T, hs) for _ in range(3))
+    q_, k_, v_ = (torch.randn(B, nh, T, hs) for _ in range(3))
     prefix = [(torch.randn(3, nh, 4, hs), torch.randn(3, nh, 4, hs)),  # 4 rows per cache row
               (torch.randn(6, nh, 1, hs), torch.randn(6, nh, 1, hs))]  # fmt: skip
     branches = torch.eye(T, dtype=torch.bool)
     branches[:, 0] = True  # a candidate and two continuations, each reading it and itself
-    for own in (None, branches):
+    for T, own in ((1, None), (3, None), (3, branches)):  # (1: one new position, fused)
+        q, k, v = q_[:, :, :T], k_[:, :, :T], v_[:, :, :T]
         allowed = torch.ones(T, T, dtype=torch.bool).tril() if own is None else own
         ref = torch.zeros(B, nh, T, hs)
         for b in range(B):
