@@ -359,7 +359,7 @@ def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
     The segments are copied out to all B rows beside the new keys and attended in one call:
     at the planner's sizes (a few keys a row, up to some thousand rows) the copy is small and
     one call beats the per-segment products a shared cache would need (``bench/latency_ab.py``:
-    2-3 ms a decision). One new position a row runs torch's fused kernel; several (a
+    about 2 ms a decision). One new position a row runs torch's fused kernel; several (a
     candidate and its outcomes, masked) the three-op formula, faster there at these short
     rows (docs/benchmarks.md "Decision latency").
     """
