@@ -372,15 +372,12 @@ def prefix_attention(q, k, v, prefix, own=None) -> torch.Tensor:
         keys.append(pk.repeat_interleave(g, 0) if g > 1 else pk)
         values.append(pv.repeat_interleave(g, 0) if g > 1 else pv)
     k, v = torch.cat([*keys, k], 2), torch.cat([*values, v], 2)
-    mask = None  # a single new position attends to every key
-    if own is not None or T > 1:
-        if own is None:
-            own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
-        seen = torch.ones(T, k.shape[2] - T, dtype=torch.bool, device=q.device)
-        mask = torch.cat([seen, own], 1)
-    if mask is None:
+    if own is None and T == 1:  # one new position a row: it attends to every key
         return F.scaled_dot_product_attention(q, k, v)
-    return three_op_attention(q, k, v, mask)
+    if own is None:
+        own = torch.ones(T, T, dtype=torch.bool, device=q.device).tril()
+    seen = torch.ones(T, k.shape[2] - T, dtype=torch.bool, device=q.device)
+    return three_op_attention(q, k, v, torch.cat([seen, own], 1))
 
 
 class CausalTransformer(nn.Module):
