@@ -243,7 +243,10 @@ def op_profile(model, cfg, c, decisions: int = 10, top: int = 12) -> list[dict]:
     rows = [{"op": e.key, "ms": e.self_cpu_time_total / 1e3 / decisions,
              "calls": e.count / decisions, "share": e.self_cpu_time_total / total}
             for e in events[:top]]  # fmt: skip
-    print(f"top operators, self CPU time per decision ({decisions} decisions, profiled)")
+    calls = sum(e.count for e in events) / decisions
+    print(f"top operators, self CPU time per decision ({decisions} decisions, profiled: "
+          f"{total / 1e3 / decisions:.1f} ms and {calls:.0f} operator calls a decision, "
+          "nested ones included)")  # fmt: skip
     print("| operator | ms | calls | share |\n|---|---|---|---|")
     for r in rows:
         print(f"| `{r['op']}` | {r['ms']:.2f} | {r['calls']:.0f} | {100 * r['share']:.0f} % |")
