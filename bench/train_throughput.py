@@ -72,8 +72,9 @@ def run_fit(train, cfg, episodes, steps, wrap=None, warm: int = 0):
     seconds, first, real_stage = {}, {}, train.train_stage
 
     def timed_stage(*a, **k):
-        name = next(x for x in a if isinstance(x, str))  # the stage's name, in any version
-        a, calls, step_fn = list(a), [0], a[3]  # train_stage(job, name, model, step_fn, ...)
+        # train_stage([job,] name, model, step_fn, ...): older commits have no job first
+        at = next(i for i, x in enumerate(a) if isinstance(x, str))
+        name, a, calls, step_fn = a[at], list(a), [0], a[at + 2]
 
         def counted(*sa, **sk):
             if calls[0] == warm:
@@ -81,7 +82,7 @@ def run_fit(train, cfg, episodes, steps, wrap=None, warm: int = 0):
             calls[0] += 1
             return step_fn(*sa, **sk)
 
-        a[3] = counted
+        a[at + 2] = counted
         with wrap(name) if wrap else contextlib.nullcontext():
             t0 = time.perf_counter()
             real_stage(*a, **k)
