@@ -183,6 +183,30 @@ def test_bf16_attention_is_the_fused_kernel(prefix):
     torch.testing.assert_close(got.float(), ref, atol=2e-2, rtol=2e-2)
 
 
+@pytest.mark.parametrize("prefix", [0, 3])
+def test_training_attention_is_the_fused_kernel(prefix):
+    """Training on the CPU (gradients recorded) uses the three-op formula: the fused kernel's
+    values and gradients, to fp32 rounding; without gradients the fused kernel itself runs."""
+    torch.manual_seed(0)
+    T = 5
+    q = torch.randn(8, 2, T, 16, requires_grad=True)
+    k, v = (torch.randn(8, 2, prefix + T, 16, requires_grad=True) for _ in range(2))
+    mask = None
+    if prefix:
+        mask = torch.arange(prefix + T) <= prefix + torch.arange(T)[:, None]
+    w = torch.randn(8, 2, T, 16)
+    got = rqvae.attention(q, k, v, mask)
+    assert got.grad_fn is not None and "Flash" not in type(got.grad_fn).__name__
+    grads = torch.autograd.grad((got * w).sum(), (q, k, v))
+    ref = F.scaled_dot_product_attention(q, k, v, mask, is_causal=mask is None)
+    refs = torch.autograd.grad((ref * w).sum(), (q, k, v))
+    torch.testing.assert_close(got, ref)
+    for g, r in zip(grads, refs):
+        torch.testing.assert_close(g, r)
+    with torch.no_grad():
+        torch.testing.assert_close(rqvae.attention(q, k, v, mask), ref)
+
+
 def close_grads(grads, grads_ref, cos_min=0.99):
     """bf16 gradients point where the fp32 ones do (cosine per tensor) with the same norm."""
     for g, g_ref in zip(grads, grads_ref):
