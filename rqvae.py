@@ -284,7 +284,7 @@ def attention(q, k, v, mask=None, dropout_p: float = 0.0) -> torch.Tensor:
     ``--bf16``): over our 8 tokens the three-op formula is faster there (the flash kernel's
     blocks are sized for long sequences, and its backward most of all: fp32 forward +
     backward of 256 chunks x 4 heads 3.5-3.8 against 6.1-6.3 ms; a training step 6-7 % less
-    on one thread, 25-30 % on two; bf16 2x; docs/benchmarks.md "Training throughput").
+    on one thread; bf16 2x; docs/benchmarks.md "Training throughput").
     Planning and validation (no gradients, fp32) keep the fused kernel."""
     if q.device.type != "cpu" or not (q.requires_grad or q.dtype == torch.bfloat16):
         causal = mask is None
