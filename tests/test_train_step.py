@@ -166,16 +166,23 @@ def test_fused_adamw_takes_the_plain_step():
         torch.testing.assert_close(pa, pb)
 
 
-@pytest.mark.parametrize("prefix", [0, 3])
-def test_bf16_attention_is_the_fused_kernel(prefix):
-    """The three-op formula used for bf16 on the CPU = torch's kernel on the same numbers."""
+def attention_inputs(prefix: int, T: int = 5):
+    """q ``(8, 2, T, 16)``, k / v ``(8, 2, prefix + T, 16)`` (fp32, seed 0) and the mask of T
+    new positions after a prefix (None without one: causal)."""
     torch.manual_seed(0)
-    T = 5
-    q = torch.randn(8, 2, T, 16).bfloat16()
-    k, v = (torch.randn(8, 2, prefix + T, 16).bfloat16() for _ in range(2))
+    q = torch.randn(8, 2, T, 16)
+    k, v = (torch.randn(8, 2, prefix + T, 16) for _ in range(2))
     mask = None
     if prefix:
         mask = torch.arange(prefix + T) <= prefix + torch.arange(T)[:, None]
+    return q, k, v, mask
+
+
+@pytest.mark.parametrize("prefix", [0, 3])
+def test_bf16_attention_is_the_fused_kernel(prefix):
+    """The three-op formula used for bf16 on the CPU = torch's kernel on the same numbers."""
+    q, k, v, mask = attention_inputs(prefix)
+    q, k, v = q.bfloat16(), k.bfloat16(), v.bfloat16()
     got = rqvae.attention(q, k, v, mask)
     assert got.dtype == torch.bfloat16
     ref = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), mask,
@@ -187,14 +194,9 @@ def test_bf16_attention_is_the_fused_kernel(prefix):
 def test_training_attention_is_the_fused_kernel(prefix):
     """Training on the CPU (gradients recorded) uses the three-op formula: the fused kernel's
     values and gradients, to fp32 rounding; without gradients the fused kernel itself runs."""
-    torch.manual_seed(0)
-    T = 5
-    q = torch.randn(8, 2, T, 16, requires_grad=True)
-    k, v = (torch.randn(8, 2, prefix + T, 16, requires_grad=True) for _ in range(2))
-    mask = None
-    if prefix:
-        mask = torch.arange(prefix + T) <= prefix + torch.arange(T)[:, None]
-    w = torch.randn(8, 2, T, 16)
+    q, k, v, mask = attention_inputs(prefix)
+    q, k, v = q.requires_grad_(), k.requires_grad_(), v.requires_grad_()
+    w = torch.randn_like(q)
     got = rqvae.attention(q, k, v, mask)
     assert got.grad_fn is not None and "Flash" not in type(got.grad_fn).__name__
     grads = torch.autograd.grad((got * w).sum(), (q, k, v))
